@@ -1,0 +1,45 @@
+# convoy-relay: two commands a newcomer needs -- `make demo` and `make test`.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint typecheck unit bench venv board-venv system-deps clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	@echo ">> creating $(VENV) with $(PYTHON) and pinned dependencies (first run only)"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --upgrade pip
+	@$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	@touch $(STAMP)
+
+# Debian packages some tests need (headless Chromium for the monitor test). Root only;
+# elsewhere the browser test is skipped with its reason.
+system-deps:
+	@if [ ! -x /usr/bin/chromium ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo ">> installing Debian chromium for the operator-monitor browser test"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	    || echo "!! chromium install failed: the browser test will be skipped"; \
+	fi
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check companion gcs_bridge sim tests
+	$(VENV)/bin/mypy
+
+unit: $(STAMP)
+	$(PY) -m pytest -q
+
+test: $(STAMP) system-deps lint
+	$(PY) -m pytest -q -p no:cacheprovider
+
+bench: $(STAMP)
+	$(PY) -m sim.bench
+
+demo: $(STAMP)
+	$(VENV)/bin/relay-sim demo
+
+clean:
+	rm -rf $(VENV) build bench-results .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,21 @@
+"""``relay-companion``: the flight program and its tools."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from companion.cliutil import dispatch
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "params": ("companion.commands.params_cmd", "validate a parameter file and print it"),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return dispatch(
+        "relay-companion", "convoy-relay companion (runs on the UAV's board)", COMMANDS, argv
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

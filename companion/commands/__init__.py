@@ -1,0 +1,1 @@
+"""Sub-commands of ``relay-companion`` (one module each)."""

@@ -1,0 +1,1 @@
+"""Sub-commands of ``relay-gcs`` (one module each)."""

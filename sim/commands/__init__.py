@@ -1,0 +1,1 @@
+"""Sub-commands of ``relay-sim`` (one module each)."""

@@ -1,0 +1,89 @@
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from companion.params import ParamsError, load_params, params_from_mapping
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT = ROOT / "params" / "default.toml"
+
+
+def _data() -> dict:
+    return tomllib.loads(DEFAULT.read_text())
+
+
+def test_default_matches_table_one(params):
+    assert params.uav.v0_m_s == 20.0 and params.uav.v_max_m_s == 10.0
+    assert params.orbit.r_d_m == 45.0 and params.nmpc.r_c_m == 50.0
+    assert params.uav.w_chi_max_rad_s == 0.6 and params.uav.w_gamma_max_rad_s == 0.15
+    assert params.nmpc.horizon == 6 and params.nmpc.ts_s == 0.5
+    assert params.nmpc.q_r == pytest.approx(params.nmpc.p_r / params.nmpc.horizon)
+    assert params.feasible.r_com_max_m == 300.0
+
+
+def test_unknown_key_names_file_section_and_key(tmp_path):
+    text = DEFAULT.read_text().replace("[uav]\n", "[uav]\nbogus_m = 3.0\n")
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    with pytest.raises(ParamsError, match=r"p\.toml \[uav\]: unknown key 'bogus_m'"):
+        load_params(f)
+
+
+def test_missing_key(tmp_path):
+    text = "\n".join(ln for ln in DEFAULT.read_text().splitlines() if not ln.startswith("tau_v_s"))
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    with pytest.raises(ParamsError, match=r"\[uav\]: missing key 'tau_v_s'"):
+        load_params(f)
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "msg"),
+    [
+        ("uav", "v0_m_s", "fast", "must be a number"),
+        ("uav", "v0_m_s", -1.0, "must be > 0"),
+        ("uav", "v0_m_s", float("nan"), "must be finite"),
+        ("nmpc", "horizon", 2.5, "must be an integer"),
+        ("nmpc", "solver", "magic", "'sqpmethod' or 'ipopt'"),
+        ("mission", "name", "a/b", "Zenoh key chunk"),
+        ("orbit", "h_max_m", 10.0, "h_max_m must be above h_min_m"),
+        ("uav", "v_max_m_s", 25.0, "v_max_m_s must be below v0_m_s"),
+    ],
+)
+def test_bad_values(section, key, value, msg):
+    data = _data()
+    data[section][key] = value
+    with pytest.raises(ParamsError, match=msg):
+        params_from_mapping(data, "x.toml")
+
+
+def test_missing_and_unknown_section():
+    data = _data()
+    del data["nmpc"]
+    with pytest.raises(ParamsError, match=r"missing section \[nmpc\]"):
+        params_from_mapping(data)
+    data = _data()
+    data["extra"] = {}
+    with pytest.raises(ParamsError, match=r"unknown section \[extra\]"):
+        params_from_mapping(data)
+
+
+def test_unreadable_and_invalid_toml(tmp_path):
+    with pytest.raises(ParamsError, match="cannot read"):
+        load_params(tmp_path / "nope.toml")
+    f = tmp_path / "bad.toml"
+    f.write_text("[uav\n")
+    with pytest.raises(ParamsError, match="not valid TOML"):
+        load_params(f)
+
+
+def test_hash_stable_and_sensitive(params):
+    data = _data()
+    assert params_from_mapping(data).hash() == params.hash()
+    data["orbit"]["r_d_m"] = 46.0
+    other = params_from_mapping(data)
+    assert other.hash() != params.hash()
+    assert other.hash("nmpc") == params.hash("nmpc")
