@@ -7,6 +7,10 @@ from east counter-clockwise as in the paper.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,3 +54,26 @@ class GuidanceCommand:
     turn_rate_rad_s: float
     path_angle_rate_rad_s: float
     climb_rate_m_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class OrbitLookup:
+    """Desired orbits for N convoy positions (one per horizon stage, say).
+
+    ``centre_xy_m`` (N, 2) is the absolute orbit centre in the local frame, ``height_m`` (N,)
+    the orbit height, ``std_m`` (N,) the GP predictive std of the height (0 for exact orbits),
+    ``valid`` (N,) False where the position is outside the table, masked, or has no orbit:
+    never a made-up value (the other fields are NaN there).
+    """
+
+    centre_xy_m: NDArray[np.float64]
+    height_m: NDArray[np.float64]
+    std_m: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+
+
+class OrbitSource(Protocol):
+    """Anything that gives desired orbits for convoy positions: an orbit table on the board,
+    the exact geometry on the ground."""
+
+    def lookup(self, xy_m: NDArray[np.float64]) -> OrbitLookup: ...

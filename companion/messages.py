@@ -23,6 +23,7 @@ PREFIX = "convoy-relay"
 TRACK_SCHEMA = "convoy-relay/convoy-track"
 PLAN_SCHEMA = "convoy-relay/uav-plan"
 STATUS_SCHEMA = "convoy-relay/uav-status"
+SIM_CLOCK_SCHEMA = "convoy-relay/sim-clock"
 SCHEMA_VERSION = 1
 
 
@@ -59,6 +60,11 @@ def key_all_status(mission: str) -> str:
 
 def key_alive_uav(mission: str, uav_id: str) -> str:
     return f"{PREFIX}/{_chunk(mission, 'mission')}/alive/uav/{_chunk(uav_id, 'uav id')}"
+
+
+def key_sim_clock(mission: str) -> str:
+    """SITL only: the simulator world publishes its time here (payload: encode_sim_clock)."""
+    return f"{PREFIX}/{_chunk(mission, 'mission')}/sim/clock"
 
 
 def key_alive_gcs(mission: str) -> str:
@@ -344,3 +350,12 @@ def decode_status(payload: bytes | bytearray | memoryview | str) -> StatusMsg:
         solve_ms=_num(obj, "solve_ms", optional=True),
         counters=dict(counters),
     )
+
+
+# --- simulator clock (SITL only) -----------------------------------------------------------
+def encode_sim_clock(t_s: float) -> bytes:
+    return _dump({"schema": SIM_CLOCK_SCHEMA, "version": SCHEMA_VERSION, "t_s": t_s})
+
+
+def decode_sim_clock(payload: bytes | bytearray | memoryview | str) -> float:
+    return float(_num(_load(payload, SIM_CLOCK_SCHEMA), "t_s") or 0.0)
