@@ -6,7 +6,11 @@ from collections.abc import Sequence
 
 from companion.cliutil import dispatch
 
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "convoy": ("gcs_bridge.commands.convoy_cmd", "publish the convoy track on Zenoh (route, case, MAVLink, NMEA)"),
+    "monitor": ("gcs_bridge.commands.monitor_cmd", "serve the live operator monitor page on localhost"),
+    "relay-point": ("gcs_bridge.commands.relay_point_cmd", "compute (and publish) the intermediate relay loiter point"),
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
