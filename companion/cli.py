@@ -8,6 +8,8 @@ from companion.cliutil import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "params": ("companion.commands.params_cmd", "validate a parameter file and print it"),
+    "install-service": ("companion.commands.install_service_cmd", "install the systemd unit and /etc/convoy-relay skeleton"),
+    "table-fetch": ("companion.commands.table_fetch_cmd", "fetch the orbit table from the GCS over Zenoh (verified, atomic)"),
 }
 
 

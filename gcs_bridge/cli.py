@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from companion.cliutil import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "table-serve": ("gcs_bridge.commands.table_serve_cmd", "serve an orbit table to the UAVs over Zenoh"),
     "convoy": ("gcs_bridge.commands.convoy_cmd", "publish the convoy track on Zenoh (route, case, MAVLink, NMEA)"),
     "monitor": ("gcs_bridge.commands.monitor_cmd", "serve the live operator monitor page on localhost"),
     "relay-point": ("gcs_bridge.commands.relay_point_cmd", "compute (and publish) the intermediate relay loiter point"),
