@@ -1,0 +1,195 @@
+"""ArduPlane GUIDED adapter: speed, turn rate and climb as ArduPlane really accepts them.
+
+- speed: ``MAV_CMD_GUIDED_CHANGE_SPEED`` (COMMAND_INT, airspeed type, m/s, param3 = 0 for
+  ArduPlane's own acceleration). Re-sent when it changes by more than 0.25 m/s, at least every
+  ``refresh_s``, and on every engagement (targets reset on every mode change).
+- turn rate, ``turn="roll"`` (default): ``SET_ATTITUDE_TARGET`` with type_mask 198 (roll
+  only; TECS keeps pitch and throttle, i.e. speed and height), q = (roll, 0, 0) (q's yaw goes
+  to the rudder, so it is 0), bank = atan(v w_eff / g) where w_eff closes the loop on the
+  measured course rate. Re-sent by ``stream`` so the 3 s GUIDED_TIMEOUT never lapses while
+  engaged. ``turn="heading"``: ``MAV_CMD_GUIDED_CHANGE_HEADING`` (param1 0 = course over
+  ground) to the course ``lookahead_s`` ahead with lateral acceleration limit v |w_eff|,
+  which is what makes ArduPlane bank atan(a/g).
+- climb, ``climb="altitude"`` (default): ``MAV_CMD_GUIDED_CHANGE_ALTITUDE`` (COMMAND_INT,
+  MAV_FRAME_GLOBAL = AMSL, param3 = 0) to an altitude the plane can reach within one tick at
+  the commanded climb rate. ArduPlane ignores that command's rate (ArduPilot issue 33846) and
+  climbs at its TECS limits; a non-zero param3 barely moves it (measured). ``climb="pitch"``:
+  a roll+pitch override (type_mask 196), pitch = asin(climb / v) + ``pitch_trim_rad``.
+- hold (hand back): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT only) at the orbit centre,
+  radius r_d less ArduPlane's measured ~16 m overshoot, counter-clockwise (param4 < 0) like the
+  NMPC's orbits; ArduPlane then loiters there on its own in GUIDED.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink import mavutil
+
+from companion.adapters.base import (
+    CommandRefused,
+    Envelope,
+    MavlinkPort,
+    Sent,
+    TurnRateLoop,
+    euler_to_quaternion,
+)
+from companion.datatypes import GuidanceCommand, Orbit, VehicleState
+from companion.frames import G_M_S2, GeoOrigin, course_to_heading_deg, wrap_pi_scalar
+from companion.params import Params
+
+mav = mavutil.mavlink
+
+TYPE_MASK_ROLL_ONLY = 198  # ignore body rates, throttle; attitude bits -> roll only (ArduPlane)
+TYPE_MASK_ROLL_PITCH = 196
+TYPE_MASK_PITCH_ONLY = 197
+REPOSITION_RADIUS_OVERSHOOT_M = 16.0
+TURNS = ("roll", "heading")
+CLIMBS = ("altitude", "pitch")
+
+
+class ArduPlaneAdapter:
+    name = "ardupilot"
+    control_mode = "GUIDED"
+
+    def __init__(
+        self,
+        port: MavlinkPort,
+        params: Params,
+        origin: GeoOrigin,
+        *,
+        turn: str = "roll",
+        climb: str = "altitude",
+        refresh_s: float = 2.0,
+        lookahead_s: float = 1.0,
+        pitch_trim_rad: float = 0.03,
+    ) -> None:
+        if turn not in TURNS:
+            raise ValueError(f"ArduPlane turn method {turn!r} must be one of {TURNS}")
+        if climb not in CLIMBS:
+            raise ValueError(f"ArduPlane climb method {climb!r} must be one of {CLIMBS}")
+        self.port = port
+        self.params = params
+        self.origin = origin
+        self.turn = turn
+        self.climb = climb
+        self.refresh_s = refresh_s
+        self.lookahead_s = lookahead_s
+        self.pitch_trim_rad = pitch_trim_rad
+        self.envelope = Envelope(params.envelope)
+        self.loop = TurnRateLoop()
+        self.refused = 0
+        self._last_speed: tuple[float, float] | None = None  # value, time
+        self._override: tuple[float, float] | None = None  # roll, pitch to re-send
+        self._last_override_s = -math.inf
+
+    def in_control(self, mode: str) -> bool:
+        return mode == self.control_mode
+
+    def engage(self, state: VehicleState, now_s: float) -> list[Sent]:
+        """Fresh start in GUIDED: every target is re-sent on the next command."""
+        self.loop.reset()
+        self._last_speed = None
+        self._override = None
+        return []
+
+    def release(self) -> None:
+        """Stop at once: nothing more is sent (the override lapses in ArduPlane's 3 s)."""
+        self._override = None
+        self._last_speed = None
+        self.loop.reset()
+
+    def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
+        return []  # GUIDED needs no stream before engagement
+
+    def command(self, cmd: GuidanceCommand, state: VehicleState, now_s: float,
+                plan_xyz_t: tuple[tuple[float, float, float, float], ...] = ()) -> list[Sent]:
+        try:
+            Envelope.check(airspeed=cmd.airspeed_m_s, turn_rate=cmd.turn_rate_rad_s,
+                           climb=cmd.climb_rate_m_s, state_z=state.z_m,
+                           state_v=state.airspeed_m_s, state_chi=state.chi_rad)
+        except CommandRefused:
+            self.refused += 1
+            self._override = None
+            raise
+        out: list[Sent] = []
+        out.extend(self._speed(cmd.airspeed_m_s, now_s))
+        v = max(state.airspeed_m_s, self.params.envelope.airspeed_min_m_s)
+        w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
+        clamped: list[str] = []
+        roll = self.envelope.bank(math.atan(v * w_eff / G_M_S2), clamped)
+        climb = self.envelope.climb(cmd.climb_rate_m_s, clamped)
+        pitch: float | None = None
+        if self.climb == "pitch":
+            pitch = self.envelope.pitch(math.asin(max(-1.0, min(1.0, climb / v)))
+                                        + self.pitch_trim_rad, v, clamped)
+        if self.turn == "roll":
+            self._override = (roll, pitch if pitch is not None else 0.0)
+            out.append(self._send_override(now_s, clamped))
+        else:
+            w_lim = G_M_S2 * math.tan(roll) / v  # the turn rate the clamped bank allows
+            chi_t = wrap_pi_scalar(state.chi_rad + w_lim * self.lookahead_s)
+            accel = self.envelope.lateral_accel(max(abs(v * w_lim), 0.5), clamped)
+            hdg = course_to_heading_deg(chi_t)
+            self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_HEADING, mav.MAV_FRAME_GLOBAL,
+                                  0.0, hdg, accel)
+            out.append(Sent("change_heading", {"heading_deg": hdg, "lateral_accel_m_s2": accel,
+                                               "bank_rad": math.atan(accel / G_M_S2)},
+                            tuple(clamped)))
+            if pitch is not None:
+                self._override = (0.0, pitch)
+                out.append(self._send_override(now_s, clamped))
+        if self.climb == "altitude":
+            target_z = state.z_m + climb * self.params.companion.tick_s
+            alt_amsl = self.origin.alt_m + target_z
+            self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, mav.MAV_FRAME_GLOBAL,
+                                  0.0, 0.0, 0.0, 0.0, 0, 0, alt_amsl)
+            out.append(Sent("change_altitude", {"alt_amsl_m": alt_amsl, "target_z_m": target_z,
+                                                "climb_m_s": climb}, tuple(clamped)))
+        return out
+
+    def _speed(self, v_cmd: float, now_s: float) -> list[Sent]:
+        clamped: list[str] = []
+        v = self.envelope.airspeed(v_cmd, clamped)
+        last = self._last_speed
+        if last is not None and abs(last[0] - v) <= 0.25 and now_s - last[1] < self.refresh_s:
+            return []
+        self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_SPEED, mav.MAV_FRAME_GLOBAL,
+                              float(mav.SPEED_TYPE_AIRSPEED), v, 0.0)
+        self._last_speed = (v, now_s)
+        return [Sent("change_speed", {"airspeed_m_s": v}, tuple(clamped))]
+
+    def _send_override(self, now_s: float, clamped: list[str]) -> Sent:
+        assert self._override is not None
+        roll, pitch = self._override
+        if self.climb != "pitch":
+            mask = TYPE_MASK_ROLL_ONLY
+        elif self.turn == "roll":
+            mask = TYPE_MASK_ROLL_PITCH
+        else:
+            mask = TYPE_MASK_PITCH_ONLY
+        self.port.set_attitude_target(mask, euler_to_quaternion(roll, pitch, 0.0))
+        self._last_override_s = now_s
+        return Sent("attitude_override", {"roll_rad": roll, "pitch_rad": pitch,
+                                          "type_mask": float(mask)}, tuple(clamped))
+
+    def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]:
+        """Keep the roll override alive between ticks (ArduPlane drops it after 3 s)."""
+        if self._override is None or now_s - self._last_override_s < 1.0:
+            return []
+        return [self._send_override(now_s, [])]
+
+    def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
+        """Hand back: ArduPlane loiters at the last orbit centre by itself (DO_REPOSITION)."""
+        self.release()
+        vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
+        if not all(math.isfinite(v) for v in vals):
+            raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
+        lat, lon, alt_mm = self.origin.enu_to_mavlink(
+            (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
+        radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)
+        self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL,
+                              -1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), radius, -1.0,
+                              lat, lon, alt_mm / 1000.0)
+        return [Sent("reposition", {"lat_e7": float(lat), "lon_e7": float(lon),
+                                    "alt_amsl_m": alt_mm / 1000.0, "radius_m": radius})]

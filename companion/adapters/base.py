@@ -1,0 +1,175 @@
+"""The adapter protocol, the port adapters send through, and the last-step envelope clamp.
+
+Every number that leaves the companion for an autopilot passes :class:`Envelope` first,
+whatever produced it (NMPC, LVFG, a hold, a bug): airspeed within
+[airspeed_min, airspeed_max], bank within +-bank_max, climb within [-sink_max, climb_max],
+pitch within +-asin(climb_max / v). A non-finite input is never sent: the adapter sends
+nothing that tick and counts it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from companion.datatypes import GuidanceCommand, Orbit, VehicleState
+from companion.params import EnvelopeParams
+
+
+class MavlinkPort(Protocol):
+    """What adapters need of :class:`companion.mavlink_link.MavlinkLink` (tests may fake it)."""
+
+    def command_int(self, command: int, frame: int, p1: float = 0.0, p2: float = 0.0,
+                    p3: float = 0.0, p4: float = 0.0, x: int = 0, y: int = 0,
+                    z: float = 0.0) -> bool: ...
+
+    def command_long(self, command: int, *params: float) -> bool: ...
+
+    def set_attitude_target(self, type_mask: int, q: tuple[float, float, float, float],
+                            thrust: float = 0.0) -> bool: ...
+
+    def set_position_target_global_int(self, type_mask: int, lat_e7: int, lon_e7: int,
+                                       alt_m: float,
+                                       vel_ned: tuple[float, float, float]) -> bool: ...
+
+
+@dataclass(slots=True)
+class Sent:
+    """What an adapter sent for one command (for the tick log and the tests)."""
+
+    kind: str
+    values: dict[str, float] = field(default_factory=dict)
+    clamped: tuple[str, ...] = ()
+
+
+class Adapter(Protocol):
+    """Turns a guidance command into what one autopilot accepts."""
+
+    name: str
+    control_mode: str  # the mode in which the companion may command ("GUIDED", "OFFBOARD")
+
+    def in_control(self, mode: str) -> bool: ...
+
+    def engage(self, state: VehicleState, now_s: float) -> list[Sent]: ...
+
+    def command(self, cmd: GuidanceCommand, state: VehicleState, now_s: float,
+                plan_xyz_t: tuple[tuple[float, float, float, float], ...] = ()) -> list[Sent]: ...
+
+    def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]: ...
+
+    def prime(self, state: VehicleState, now_s: float) -> list[Sent]: ...
+
+    def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]: ...
+
+    def release(self) -> None: ...
+
+
+class CommandRefused(ValueError):
+    """A command had a non-finite field; nothing was sent."""
+
+
+@dataclass(slots=True)
+class Envelope:
+    p: EnvelopeParams
+    clamp_counts: dict[str, int] = field(default_factory=dict)
+
+    def _count(self, what: str) -> None:
+        self.clamp_counts[what] = self.clamp_counts.get(what, 0) + 1
+
+    @staticmethod
+    def check(**vals: float) -> None:
+        bad = [k for k, v in vals.items() if not math.isfinite(v)]
+        if bad:
+            raise CommandRefused(f"non-finite {', '.join(bad)}: nothing sent")
+
+    def airspeed(self, v: float, clamped: list[str]) -> float:
+        self.check(airspeed=v)
+        out = min(max(v, self.p.airspeed_min_m_s), self.p.airspeed_max_m_s)
+        if out != v:
+            clamped.append("airspeed")
+            self._count("airspeed")
+        return out
+
+    def bank(self, phi_rad: float, clamped: list[str]) -> float:
+        self.check(bank=phi_rad)
+        lim = math.radians(self.p.bank_max_deg)
+        out = min(max(phi_rad, -lim), lim)
+        if out != phi_rad:
+            clamped.append("bank")
+            self._count("bank")
+        return out
+
+    def climb(self, w_m_s: float, clamped: list[str]) -> float:
+        self.check(climb=w_m_s)
+        out = min(max(w_m_s, -self.p.sink_max_m_s), self.p.climb_max_m_s)
+        if out != w_m_s:
+            clamped.append("climb")
+            self._count("climb")
+        return out
+
+    def pitch(self, theta_rad: float, speed_m_s: float, clamped: list[str]) -> float:
+        self.check(pitch=theta_rad)
+        v = max(speed_m_s, self.p.airspeed_min_m_s)
+        up = math.asin(min(1.0, self.p.climb_max_m_s / v))
+        down = math.asin(min(1.0, self.p.sink_max_m_s / v))
+        out = min(max(theta_rad, -down), up)
+        if out != theta_rad:
+            clamped.append("pitch")
+            self._count("pitch")
+        return out
+
+    def lateral_accel(self, a_m_s2: float, clamped: list[str]) -> float:
+        self.check(lateral_accel=a_m_s2)
+        lim = 9.80665 * math.tan(math.radians(self.p.bank_max_deg))
+        out = min(max(a_m_s2, 0.0), lim)
+        if out != a_m_s2:
+            clamped.append("lateral_accel")
+            self._count("lateral_accel")
+        return out
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """ZYX Euler (rad) -> quaternion (w, x, y, z), as MAVLink's q field wants."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+class TurnRateLoop:
+    """Closes the loop on measured course rate: the autopilots turn at 0.7-0.9 of
+    g tan(phi)/V (design.md, measured), so a pure feed-forward bank turns too wide.
+    w_eff = w_cmd + ki * integral(w_cmd - w_meas), the integral clamped to +-max_trim."""
+
+    def __init__(self, ki: float = 0.6, max_trim_rad_s: float = 0.15) -> None:
+        self.ki = ki
+        self.max_trim = max_trim_rad_s
+        self._integ = 0.0
+        self._last_s: float | None = None
+
+    def reset(self) -> None:
+        self._integ = 0.0
+        self._last_s = None
+
+    def effective(self, w_cmd: float, w_meas: float, now_s: float) -> float:
+        if self._last_s is not None and 0.0 < now_s - self._last_s <= 2.0:
+            dt = now_s - self._last_s
+            self._integ += (w_cmd - w_meas) * dt
+            lim = self.max_trim / max(self.ki, 1e-9)
+            self._integ = min(max(self._integ, -lim), lim)
+        self._last_s = now_s
+        return w_cmd + self.ki * self._integ

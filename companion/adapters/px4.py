@@ -1,0 +1,239 @@
+"""PX4 offboard adapter (fixed-wing), over pymavlink.
+
+PX4 keeps OFFBOARD only while setpoints arrive faster than 2 Hz (COM_OF_LOSS_T), and cannot
+take an airspeed through offboard setpoints, so this adapter streams at ``stream_hz``
+(10-20 Hz) between the 2 Hz solves and holds speed itself:
+
+- ``method="attitude"`` (default): ``SET_ATTITUDE_TARGET`` type_mask 0x07 (attitude +
+  thrust; PX4 SITL tracks it within ~0.2 deg and thrust is throttle directly). Roll =
+  atan(v w_eff / g) with the course-rate loop; pitch = asin(climb / v) + trim + a height
+  loop on z_ref(t) = z at the command + climb (t - t_cmd); thrust = trim + a PI speed loop
+  + a climb feed-forward. PX4 does nothing against a stall here, so the adapter does: below
+  the envelope's minimum airspeed it pitches no higher than level and opens the throttle.
+- ``method="position"``: ``SET_POSITION_TARGET_GLOBAL_INT`` position + velocity at the plan's
+  point ``lookahead_s`` ahead (PX4 flies position and position+velocity setpoints; velocity
+  alone keeps OFFBOARD but is ignored, measured).
+
+Pilot authority: the operator enables control by switching PX4 to OFFBOARD (QGroundControl's
+mode menu, or ``DO_SET_MODE 1 6``). So that the switch is possible, ``prime`` streams a
+position setpoint at the vehicle's own position while the companion waits (PX4 ignores it
+outside OFFBOARD). Leaving OFFBOARD releases the companion at once. ``hold`` hands back:
+DO_REPOSITION at the orbit centre with the change-mode flag, then DO_SET_MODE AUTO.LOITER.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink import mavutil
+
+from companion.adapters.base import (
+    CommandRefused,
+    Envelope,
+    MavlinkPort,
+    Sent,
+    TurnRateLoop,
+    euler_to_quaternion,
+)
+from companion.datatypes import GuidanceCommand, Orbit, VehicleState
+from companion.frames import G_M_S2, GeoOrigin, course_to_heading_deg, enu_to_ned
+from companion.mavlink_telemetry import px4_custom_mode
+from companion.params import Params
+
+mav = mavutil.mavlink
+
+TYPE_MASK_ATTITUDE_THRUST = 0x07
+# position + velocity, ignore acceleration (64|128|256), force (512), yaw (1024), yaw rate (2048)
+TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048
+TYPE_MASK_POS_ONLY = TYPE_MASK_POS_VEL | 8 | 16 | 32
+METHODS = ("attitude", "position")
+PX4_MAIN_AUTO, PX4_AUTO_LOITER = 4, 3
+
+
+class Px4Adapter:
+    name = "px4"
+    control_mode = "OFFBOARD"
+
+    def __init__(
+        self,
+        port: MavlinkPort,
+        params: Params,
+        origin: GeoOrigin,
+        *,
+        method: str = "attitude",
+        stream_hz: float = 10.0,
+        lookahead_s: float = 1.0,
+        thrust_trim: float = 0.55,
+        pitch_trim_rad: float = 0.03,
+        kp_speed: float = 0.08,
+        ki_speed: float = 0.02,
+        kp_height: float = 0.04,
+    ) -> None:
+        if method not in METHODS:
+            raise ValueError(f"PX4 method {method!r} must be one of {METHODS}")
+        if not 2.5 < stream_hz <= 50.0:
+            raise ValueError(f"PX4 stream rate {stream_hz} Hz must be in (2.5, 50] (COM_OF_LOSS_T)")
+        self.port = port
+        self.params = params
+        self.origin = origin
+        self.method = method
+        self.stream_period_s = 1.0 / stream_hz
+        self.lookahead_s = lookahead_s
+        self.thrust_trim = thrust_trim
+        self.pitch_trim_rad = pitch_trim_rad
+        self.kp_speed, self.ki_speed, self.kp_height = kp_speed, ki_speed, kp_height
+        self.envelope = Envelope(params.envelope)
+        self.loop = TurnRateLoop()
+        self.refused = 0
+        self._cmd: GuidanceCommand | None = None
+        self._w_eff = 0.0
+        self._t_cmd = 0.0
+        self._z_cmd = 0.0
+        self._plan: tuple[tuple[float, float, float, float], ...] = ()
+        self._speed_integ = 0.0
+        self._last_stream_s = -math.inf
+        self._prime_pos: tuple[float, float, float] | None = None
+
+    def in_control(self, mode: str) -> bool:
+        return mode == self.control_mode
+
+    def engage(self, state: VehicleState, now_s: float) -> list[Sent]:
+        self.loop.reset()
+        self._speed_integ = 0.0
+        self._prime_pos = None
+        return []
+
+    def release(self) -> None:
+        self._cmd = None
+        self._plan = ()
+        self._prime_pos = None
+        self.loop.reset()
+
+    def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
+        """While waiting for the operator: a position setpoint where the vehicle is."""
+        self._cmd = None
+        if self._prime_pos is None:
+            self._prime_pos = (state.x_m, state.y_m, state.z_m)
+        if now_s - self._last_stream_s < self.stream_period_s:
+            return []
+        self._last_stream_s = now_s
+        return [self._send_position(self._prime_pos, (0.0, 0.0, 0.0), TYPE_MASK_POS_ONLY, [])]
+
+    def command(self, cmd: GuidanceCommand, state: VehicleState, now_s: float,
+                plan_xyz_t: tuple[tuple[float, float, float, float], ...] = ()) -> list[Sent]:
+        try:
+            Envelope.check(airspeed=cmd.airspeed_m_s, turn_rate=cmd.turn_rate_rad_s,
+                           climb=cmd.climb_rate_m_s, state_z=state.z_m,
+                           state_v=state.airspeed_m_s)
+            for p in plan_xyz_t:
+                Envelope.check(t=p[0], x=p[1], y=p[2], z=p[3])
+        except CommandRefused:
+            self.refused += 1
+            self._cmd = None
+            raise
+        self._cmd = cmd
+        self._w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
+        self._t_cmd = now_s
+        self._z_cmd = state.z_m
+        self._plan = plan_xyz_t
+        self._last_stream_s = -math.inf
+        return self.stream(state, now_s)
+
+    def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]:
+        """The 10-20 Hz setpoint between solves (nothing without a command or a state)."""
+        cmd = self._cmd
+        if cmd is None or state is None or now_s - self._last_stream_s < self.stream_period_s:
+            return []
+        if now_s - self._t_cmd > 2.0:  # no fresh command for 2 s: stop (PX4 fails safe)
+            self._cmd = None
+            return []
+        dt = max(0.0, now_s - self._last_stream_s) if math.isfinite(self._last_stream_s) else 0.0
+        self._last_stream_s = now_s
+        if self.method == "position" and self._plan:
+            return [self._stream_position(cmd, now_s)]
+        return [self._stream_attitude(cmd, state, now_s, min(dt, 0.5))]
+
+    def _stream_attitude(self, cmd: GuidanceCommand, s: VehicleState, now_s: float,
+                         dt: float) -> Sent:
+        clamped: list[str] = []
+        env = self.params.envelope
+        v_cmd = self.envelope.airspeed(cmd.airspeed_m_s, clamped)
+        v = max(s.airspeed_m_s, 1.0)
+        roll = self.envelope.bank(math.atan(max(v, env.airspeed_min_m_s) * self._w_eff / G_M_S2),
+                                  clamped)
+        climb = self.envelope.climb(cmd.climb_rate_m_s, clamped)
+        age = min(now_s - self._t_cmd, 1.0)
+        z_ref = self._z_cmd + climb * age
+        gamma = math.asin(max(-1.0, min(1.0, climb / max(v, env.airspeed_min_m_s))))
+        pitch = gamma + self.pitch_trim_rad + self.kp_height * (z_ref - s.z_m)
+        err = v_cmd - s.airspeed_m_s
+        self._speed_integ = min(max(self._speed_integ + err * dt, -10.0), 10.0)
+        thrust = self.thrust_trim + self.kp_speed * err + self.ki_speed * self._speed_integ \
+            + 0.5 * math.sin(gamma)
+        if s.airspeed_m_s < env.airspeed_min_m_s:  # stall guard: PX4 will not do it for us
+            pitch = min(pitch, 0.0)
+            thrust = 1.0
+            clamped.append("stall_guard")
+        pitch = self.envelope.pitch(pitch, v, clamped)
+        thrust = min(max(thrust, 0.0), 1.0)
+        yaw = math.radians(course_to_heading_deg(s.chi_rad))
+        self.port.set_attitude_target(TYPE_MASK_ATTITUDE_THRUST,
+                                      euler_to_quaternion(roll, pitch, yaw), thrust)
+        return Sent("attitude_thrust", {"roll_rad": roll, "pitch_rad": pitch, "thrust": thrust,
+                                        "airspeed_cmd_m_s": v_cmd}, tuple(clamped))
+
+    def _stream_position(self, cmd: GuidanceCommand, now_s: float) -> Sent:
+        clamped: list[str] = []
+        plan = self._plan
+        t_look = now_s + self.lookahead_s
+        ts = [p[0] for p in plan]
+        i = max(1, min(len(plan) - 1, next((k for k, t in enumerate(ts) if t >= t_look),
+                                           len(plan) - 1)))
+        pos: tuple[float, ...]
+        vel: tuple[float, ...]
+        if len(plan) == 1:
+            pos = plan[0][1:]
+            vel = (0.0, 0.0, 0.0)
+        else:
+            a, b = plan[i - 1], plan[i]
+            span = max(b[0] - a[0], 1e-6)
+            f = min(max((t_look - a[0]) / span, 0.0), 1.5)
+            pos = tuple(a[k] + f * (b[k] - a[k]) for k in (1, 2, 3))
+            vel = tuple((b[k] - a[k]) / span for k in (1, 2, 3))
+        horiz = math.hypot(vel[0], vel[1])
+        speed = self.envelope.airspeed(horiz, clamped) if horiz > 0.1 else horiz
+        scale = speed / horiz if horiz > 0.1 else 1.0
+        vz = self.envelope.climb(vel[2], clamped)
+        return self._send_position((pos[0], pos[1], pos[2]),
+                                   (vel[0] * scale, vel[1] * scale, vz), TYPE_MASK_POS_VEL,
+                                   clamped)
+
+    def _send_position(self, pos_enu: tuple[float, float, float],
+                       vel_enu: tuple[float, float, float], mask: int,
+                       clamped: list[str]) -> Sent:
+        Envelope.check(x=pos_enu[0], y=pos_enu[1], z=pos_enu[2])
+        lat, lon, alt_mm = self.origin.enu_to_mavlink(pos_enu)
+        vn = enu_to_ned(vel_enu)
+        vel_ned = (float(vn[0]), float(vn[1]), float(vn[2]))
+        self.port.set_position_target_global_int(mask, lat, lon, alt_mm / 1000.0, vel_ned)
+        return Sent("position_target", {"x_m": pos_enu[0], "y_m": pos_enu[1], "z_m": pos_enu[2],
+                                        "vn_m_s": vel_ned[0], "ve_m_s": vel_ned[1],
+                                        "vd_m_s": vel_ned[2]}, tuple(clamped))
+
+    def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
+        """Hand back: PX4 Hold (AUTO.LOITER) at the last orbit centre."""
+        self.release()
+        vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
+        if not all(math.isfinite(v) for v in vals):
+            raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
+        lat, lon, alt_mm = self.origin.enu_to_mavlink(
+            (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
+        self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL, -1.0,
+                              float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), orbit.radius_m,
+                              math.nan, lat, lon, alt_mm / 1000.0)
+        self.port.command_long(mav.MAV_CMD_DO_SET_MODE,
+                               float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                               float(PX4_MAIN_AUTO), float(PX4_AUTO_LOITER))
+        return [Sent("reposition_and_hold", {"lat_e7": float(lat), "lon_e7": float(lon),
+                                             "alt_amsl_m": alt_mm / 1000.0,
+                                             "custom_mode": float(px4_custom_mode(4, 3))})]

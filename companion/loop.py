@@ -1,0 +1,435 @@
+"""One companion tick: predict the convoy, look up the orbits, guide, command.
+
+:class:`Companion` owns the flight loop's logic; its edges are small ports (``VehicleLink``
+for MAVLink, ``Bus`` for Zenoh, an ``OrbitSource``, a ``Guidance``, an adapter factory and a
+``Clock``), so tests drive it with a ManualClock and real or fake edges alike.
+
+``tick()`` once per ``tick_s``: ingest tracks -> vehicle state -> supervisor decision ->
+(if commanding) convoy prediction at the horizon stage times -> orbit lookup -> guidance ->
+adapter (through the envelope clamp) -> plan and status out, STATUSTEXT on changes,
+NAMED_VALUE_FLOAT values, one JSON line in the tick log. ``stream()`` between ticks keeps the
+adapter's setpoint stream alive. ``run()`` paces both on the injected clock, measures every
+tick against its deadline and counts overruns. Nothing in a tick may raise out of it.
+
+Time bases: the clock's (simulator time in SITL from telemetry, monotonic in flight) for
+deadlines, vehicle stamps and guidance; mission time = clock + ``mission_offset_s`` for the
+convoy track and the plans exchanged with the pair.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TextIO
+
+import numpy as np
+
+from companion import messages as m
+from companion.adapters.base import Adapter, CommandRefused, Sent
+from companion.clock import Clock
+from companion.convoy_predict import ConvoyTrack, TrackRejected
+from companion.datatypes import Orbit, OrbitLookup, OrbitSource, VehicleState
+from companion.guidance import (
+    Guidance,
+    GuidanceError,
+    GuidanceInput,
+    GuidanceOutput,
+    GuidanceStatus,
+    PairPlan,
+)
+from companion.params import Params
+from companion.supervisor import STATUS_STATE, Decision, Observation, State, Supervisor
+
+log = logging.getLogger("companion.loop")
+
+SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
+
+
+class VehicleLink(Protocol):
+    """What the loop needs of :class:`companion.mavlink_link.MavlinkLink`."""
+
+    @property
+    def autopilot(self) -> str: ...
+
+    @property
+    def counters(self) -> dict[str, int]: ...
+
+    def silent(self) -> bool: ...
+
+    def state(self) -> VehicleState | None: ...
+
+    def statustext(self, severity: int, text: str) -> bool: ...
+
+    def named_value_float(self, name: str, value: float) -> bool: ...
+
+
+class Bus(Protocol):
+    """What the loop needs of :class:`companion.zenoh_link.ZenohLink`."""
+
+    pair_alive: bool
+
+    def take_tracks(self) -> list[Any]: ...
+
+    def pair_plan(self) -> Any: ...
+
+    def publish_plan(self, msg: m.PlanMsg) -> bool: ...
+
+    def publish_status(self, msg: m.StatusMsg) -> bool: ...
+
+    def counters_copy(self) -> dict[str, int]: ...
+
+
+@dataclass(slots=True)
+class LoopCounters:
+    ticks: int = 0
+    overruns: int = 0
+    missed_ticks: int = 0
+    commands: int = 0
+    refused: int = 0
+    track_rejected: dict[str, int] = field(default_factory=dict)
+    guidance_status: dict[str, int] = field(default_factory=dict)
+    guidance_errors: int = 0
+    hand_backs: int = 0
+    releases: int = 0
+    tick_cost_s: list[float] = field(default_factory=list)
+
+    def flat(self) -> dict[str, int]:
+        out = {"ticks": self.ticks, "overruns": self.overruns, "missed_ticks": self.missed_ticks,
+               "commands": self.commands, "refused": self.refused,
+               "guidance_errors": self.guidance_errors, "hand_backs": self.hand_backs,
+               "releases": self.releases}
+        out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
+        out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
+        return out
+
+
+AdapterFactory = Callable[[str], Adapter]
+
+
+class Companion:
+    def __init__(
+        self,
+        params: Params,
+        *,
+        uav_id: str,
+        orbits: OrbitSource,
+        guidance: Guidance,
+        fallback: Guidance,
+        link: VehicleLink,
+        make_adapter: AdapterFactory,
+        clock: Clock,
+        bus: Bus | None = None,
+        mission_offset_s: float = 0.0,
+        log_file: TextIO | None = None,
+        stream_hz: float = 10.0,
+        cost_timer: Callable[[], float] | None = None,
+    ) -> None:
+        self.p = params
+        self.uav_id = uav_id
+        self.orbits = orbits
+        self.guidance = guidance
+        self.fallback = fallback
+        self.link = link
+        self.make_adapter = make_adapter
+        self.clock = clock
+        self.bus = bus
+        self.offset = mission_offset_s
+        self.log_file = log_file
+        self.stream_period_s = 1.0 / stream_hz
+        self.cost_timer = cost_timer
+        self.track = ConvoyTrack()
+        self.supervisor = Supervisor(params.companion)
+        self.counters = LoopCounters()
+        self.adapter: Adapter | None = None
+        self.last_orbit: Orbit | None = None  # the last valid orbit at the convoy's cell
+        self.hold_orbit: Orbit | None = None  # the orbit held while the track is stale
+        self.last_output: GuidanceOutput | None = None
+        self.last_decision: Decision | None = None
+        self.last_sent: list[Sent] = []
+        self._seq = 0
+        self._last_text = ("", -math.inf)
+
+    # --- helpers --------------------------------------------------------------------------
+    def mission_now(self) -> float:
+        return self.clock.now() + self.offset
+
+    def _ingest_tracks(self) -> None:
+        if self.bus is None:
+            return
+        for rec in self.bus.take_tracks():
+            try:
+                self.track.update(rec.msg, self.mission_now())
+            except TrackRejected as exc:
+                c = self.counters.track_rejected
+                c[exc.kind] = c.get(exc.kind, 0) + 1
+
+    def _pair(self, now_mission: float) -> PairPlan | None:
+        if self.bus is None:
+            return None
+        rec = self.bus.pair_plan()
+        if rec is None or not self.bus.pair_alive:
+            return None
+        msg: m.PlanMsg = rec.msg
+        if now_mission - msg.stamp_s > self.p.companion.pair_timeout_s or len(msg.points) < 1:
+            return None
+        t = np.array([p.t_s for p in msg.points]) - self.offset
+        xyz = np.array([[p.x_m, p.y_m, p.z_m] for p in msg.points])
+        ts = self.p.nmpc.ts_s
+        grid = t[0] + ts * np.arange(max(1, round((t[-1] - t[0]) / ts) + 1))
+        res = np.stack([np.interp(grid, t, xyz[:, j]) for j in range(3)], axis=1)
+        try:
+            return PairPlan(stamp_s=float(t[0]), ts_s=ts, xyz_m=res)
+        except GuidanceError:
+            return None
+
+    def _adapter(self) -> Adapter | None:
+        kind = self.link.autopilot
+        if not kind:
+            return None
+        if self.adapter is None or self.adapter.name != kind:
+            self.adapter = self.make_adapter(kind)
+        return self.adapter
+
+    def _lookup(self, state: VehicleState, hold: bool) -> tuple[OrbitLookup | None, bool]:
+        """Orbits for stages k = 0..N, and whether the convoy's own cell is valid."""
+        n = self.guidance.horizon
+        ts = self.guidance.ts_s
+        times = np.asarray(state.stamp_s + self.offset + ts * np.arange(n + 1), dtype=np.float64)
+        if hold:
+            o = self.hold_orbit or self.last_orbit
+            return (_fixed_lookup(o, n + 1) if o is not None else None), False
+        pred = self.track.predict(times, self.mission_now())
+        lk = self.orbits.lookup(pred.xy_m)
+        valid = np.asarray(lk.valid, dtype=bool) & np.isfinite(lk.height_m)
+        now_valid = bool(valid[0])
+        if now_valid:
+            self.last_orbit = Orbit(float(lk.centre_xy_m[0, 0]), float(lk.centre_xy_m[0, 1]),
+                                    float(lk.height_m[0]), self.p.orbit.r_d_m)
+        elif self.last_orbit is not None:  # convoy outside the table: hold the last valid orbit
+            return _fixed_lookup(self.last_orbit, n + 1), False
+        self.hold_orbit = self.last_orbit
+        if not valid.any():
+            return None, False
+        return lk, now_valid
+
+    # --- the tick -------------------------------------------------------------------------
+    def tick(self) -> Decision:
+        t0 = self.clock.now()
+        c0 = self.cost_timer() if self.cost_timer else 0.0
+        self.counters.ticks += 1
+        self._ingest_tracks()
+        now_m = t0 + self.offset
+        link_ok = not self.link.silent()
+        state = self.link.state() if link_ok else None
+        adapter = self._adapter()
+        mode = state.mode if state is not None else ""
+        age = self.track.age_s(now_m)
+        pair = self._pair(now_m)
+        lookup: OrbitLookup | None = None
+        now_valid = False
+        if state is not None and self.track.has_track:
+            holding = age > self.p.companion.track_predict_s
+            lookup, now_valid = self._lookup(state, holding)
+        obs = Observation(
+            autopilot_seen=adapter is not None,
+            link_ok=link_ok,
+            mode=mode,
+            in_control=adapter is not None and state is not None and adapter.in_control(mode),
+            have_state=state is not None,
+            track_age_s=age,
+            have_orbit=lookup is not None,
+            orbit_now_valid=now_valid,
+            pair_ok=pair is not None,
+        )
+        d = self.supervisor.step(obs)
+        sent: list[Sent] = []
+        out: GuidanceOutput | None = None
+        if d.release and adapter is not None:
+            adapter.release()
+            self.counters.releases += 1
+        if d.hand_back and adapter is not None and (self.hold_orbit or self.last_orbit):
+            orbit = self.hold_orbit or self.last_orbit
+            assert orbit is not None
+            try:
+                sent = adapter.hold(orbit, state, t0)
+                self.counters.hand_backs += 1
+            except CommandRefused as exc:
+                self.counters.refused += 1
+                log.warning("hand-back refused: %s", exc)
+        if d.command and state is not None and lookup is not None and adapter is not None:
+            if self.last_decision is None or not self.last_decision.command:
+                sent += adapter.engage(state, t0)
+            out = self._guide(state, lookup, pair)
+            if out is not None:
+                if out.status in (GuidanceStatus.FALLBACK_SHIFT, GuidanceStatus.FALLBACK_LVFG):
+                    d = self.supervisor.amend(d, "solver_fallback")
+                sent += self._send(adapter, out, state, t0)
+        elif adapter is not None and state is not None and d.state in (
+                State.WAITING, State.RELEASED) and state.armed:
+            sent += adapter.prime(state, t0)
+        self.last_output = out
+        self.last_sent = sent
+        self._report(d, state, out, lookup, now_valid)
+        elapsed = self.clock.now() - t0
+        if elapsed > self.p.companion.tick_s:
+            self.counters.overruns += 1
+        if self.cost_timer:
+            self.counters.tick_cost_s.append(self.cost_timer() - c0)
+        self._log_line(t0, elapsed, d, state, lookup, out, sent, age)
+        self.last_decision = d
+        return d
+
+    def _guide(self, state: VehicleState, lookup: OrbitLookup,
+               pair: PairPlan | None) -> GuidanceOutput | None:
+        inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair)
+        for g in (self.guidance, self.fallback):
+            try:
+                out = g.step(inp)
+            except Exception as exc:  # a broken solver must not crash the loop: next law
+                self.counters.guidance_errors += 1
+                log.warning("guidance %s raised %s: %s", g.name, exc.__class__.__name__, exc)
+                continue
+            if g is self.fallback and out.status == GuidanceStatus.OK:
+                out = GuidanceOutput(out.plan, out.command, GuidanceStatus.FALLBACK_LVFG,
+                                     out.solve_time_s, out.iterations, out.cost, out.detail)
+            k = out.status.value
+            self.counters.guidance_status[k] = self.counters.guidance_status.get(k, 0) + 1
+            return out
+        return None
+
+    def _send(self, adapter: Adapter, out: GuidanceOutput, state: VehicleState,
+              t0: float) -> list[Sent]:
+        plan_pts = tuple(
+            (out.plan.stamp_s + k * out.plan.ts_s, float(r[0]), float(r[1]), float(r[2]))
+            for k, r in enumerate(out.plan.positions())
+        )
+        try:
+            sent = adapter.command(out.command, state, t0, plan_pts)
+        except CommandRefused as exc:
+            self.counters.refused += 1
+            log.warning("command refused: %s", exc)
+            return []
+        self.counters.commands += 1
+        if self.bus is not None:
+            self._seq += 1
+            pts = tuple(m.PlanPoint(t + self.offset, x, y, z) for t, x, y, z in plan_pts)
+            if all(math.isfinite(v) for p in pts for v in (p.t_s, p.x_m, p.y_m, p.z_m)):
+                self.bus.publish_plan(m.PlanMsg(self.uav_id, self._seq, pts[0].t_s, pts))
+        return sent
+
+    def stream(self) -> list[Sent]:
+        """Between ticks: keep the adapter's setpoint stream alive (only while commanding)."""
+        d = self.last_decision
+        if d is None or not d.command or self.adapter is None or self.link.silent():
+            return []
+        return self.adapter.stream(self.link.state(), self.clock.now())
+
+    # --- reporting ------------------------------------------------------------------------
+    def _report(self, d: Decision, state: VehicleState | None, out: GuidanceOutput | None,
+                lookup: OrbitLookup | None, now_valid: bool) -> None:
+        now = self.clock.now()
+        prev = self.last_decision
+        if d.changed and not self.link.silent():
+            state_changed = prev is None or prev.state != d.state
+            text = f"relay {self.uav_id}: {d.text}"
+            if state_changed or (text != self._last_text[0] and now - self._last_text[1] >= 1.0):
+                sev = SEVERITY_INFO if d.state == State.ENGAGED else SEVERITY_WARNING
+                self.link.statustext(sev, text)
+                self._last_text = (text, now)
+        orbit = self.last_orbit if d.command else None
+        err = in_area = None
+        if orbit is not None and state is not None:
+            r = math.hypot(state.x_m - orbit.centre_x_m, state.y_m - orbit.centre_y_m)
+            err = abs(r - orbit.radius_m)
+            in_area = err <= 0.5 * orbit.radius_m and state.z_m >= orbit.height_m - 10.0
+            self.link.named_value_float("orb_err", err)
+            self.link.named_value_float("in_area", 1.0 if in_area else 0.0)
+        if out is not None:
+            self.link.named_value_float("solve_ms", out.solve_time_s * 1e3)
+        if self.bus is None:
+            return
+        counters = self.counters.flat()
+        counters.update({f"mav_{k}": v for k, v in self.link.counters.items()})
+        counters.update({f"zenoh_{k}": v for k, v in self.bus.counters_copy().items()})
+        self._seq += 1
+        self.bus.publish_status(m.StatusMsg(
+            uav_id=self.uav_id, seq=self._seq, stamp_s=now + self.offset,
+            state=STATUS_STATE[d.state], reason=d.text[:500],
+            autopilot=self.link.autopilot, mode=state.mode if state else "",
+            position_m=(state.x_m, state.y_m, state.z_m) if state else None,
+            course_rad=state.chi_rad if state else None,
+            orbit=(orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
+            if orbit else None,
+            in_area=in_area,
+            solve_ms=out.solve_time_s * 1e3 if out else None,
+            counters={k: v for k, v in list(counters.items())[:64]},
+        ))
+
+    def _log_line(self, t0: float, elapsed: float, d: Decision, state: VehicleState | None,
+                  lookup: OrbitLookup | None, out: GuidanceOutput | None, sent: list[Sent],
+                  age: float) -> None:
+        if self.log_file is None:
+            return
+        rec: dict[str, Any] = {
+            "t": round(t0, 3), "tick": self.counters.ticks, "state": d.state.value,
+            "reasons": list(d.reasons), "elapsed_s": round(elapsed, 5),
+            "track_age_s": round(age, 3) if math.isfinite(age) else None,
+        }
+        if state is not None:
+            rec["uav"] = [round(v, 2) for v in (state.x_m, state.y_m, state.z_m, state.chi_rad,
+                                                state.airspeed_m_s, state.turn_rate_rad_s)]
+            rec["mode"] = state.mode
+        if lookup is not None:
+            rec["orbit0"] = [round(float(v), 2) for v in (*lookup.centre_xy_m[0],
+                                                           lookup.height_m[0])]
+        if out is not None:
+            c = out.command
+            rec["cmd"] = [round(v, 3) for v in (c.airspeed_m_s, c.turn_rate_rad_s,
+                                                c.climb_rate_m_s)]
+            rec["guidance"] = out.status.value
+            rec["solve_ms"] = round(out.solve_time_s * 1e3, 2)
+        if sent:
+            rec["sent"] = [{"kind": s.kind, **{k: round(v, 4) for k, v in s.values.items()},
+                            **({"clamped": list(s.clamped)} if s.clamped else {})} for s in sent]
+        self.log_file.write(json.dumps(rec, allow_nan=False, default=str) + "\n")
+        self.log_file.flush()
+
+    # --- pacing ---------------------------------------------------------------------------
+    def run(self, stop: threading.Event, max_ticks: int | None = None) -> None:
+        """Tick every ``tick_s`` and stream in between, on the injected clock, until stopped."""
+        tick_s = self.p.companion.tick_s
+        next_tick = self.clock.now()
+        n = 0
+        while not stop.is_set() and (max_ticks is None or n < max_ticks):
+            now = self.clock.now()
+            if now >= next_tick:
+                try:
+                    self.tick()
+                except Exception as exc:  # the last line of defence: count, log, carry on
+                    self.counters.guidance_errors += 1
+                    log.exception("tick failed: %s", exc)
+                n += 1
+                next_tick += tick_s
+                now = self.clock.now()
+                if now >= next_tick:  # the tick overran its period: skip, do not pile up
+                    missed = int((now - next_tick) // tick_s) + 1
+                    self.counters.missed_ticks += missed
+                    next_tick += missed * tick_s
+            try:
+                self.stream()
+            except Exception as exc:
+                log.warning("stream failed: %s", exc)
+            self.clock.sleep_until(min(next_tick, now + self.stream_period_s))
+
+
+def _fixed_lookup(o: Orbit, n: int) -> OrbitLookup:
+    return OrbitLookup(
+        centre_xy_m=np.tile([o.centre_x_m, o.centre_y_m], (n, 1)).astype(float),
+        height_m=np.full(n, o.height_m),
+        std_m=np.zeros(n),
+        valid=np.ones(n, dtype=bool),
+    )

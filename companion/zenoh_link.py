@@ -1,0 +1,188 @@
+"""The companion's Zenoh side: convoy track and pair plan in, own plan and status out.
+
+Key expressions and payloads are those of :mod:`companion.messages`. Subscribed payloads are
+decoded (validated) in Zenoh's callback thread; a bad one is counted per kind
+("track_json", "plan_field", "plan_wrong_uav", ...), logged once per kind and dropped. A
+liveliness token ``alive/uav/<id>`` says this companion is up; the pair's token and the GCS's
+(``alive/gcs``) are watched so the supervisor knows who is alive.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from companion import messages as m
+from companion.zenoh_session import ZenohOptions, open_session
+
+log = logging.getLogger("companion.zenoh")
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A decoded message and when it arrived (on the companion's clock)."""
+
+    msg: Any
+    rx_s: float
+
+
+class ZenohLink:
+    def __init__(
+        self,
+        opts: ZenohOptions,
+        *,
+        mission: str,
+        uav_id: str,
+        pair_id: str | None,
+        now: Callable[[], float],
+    ) -> None:
+        if pair_id is not None and pair_id == uav_id:
+            raise ValueError(f"pair id {pair_id!r} is this UAV's own id")
+        self.opts = opts
+        self.mission = mission
+        self.uav_id = uav_id
+        self.pair_id = pair_id
+        self._now = now
+        self.key_track = m.key_track(mission)
+        self.key_own_plan = m.key_plan(mission, uav_id)
+        self.key_status = m.key_status(mission, uav_id)
+        self.key_pair_plan = m.key_plan(mission, pair_id) if pair_id else None
+        self.key_alive = m.key_alive_uav(mission, uav_id)
+        self.key_pair_alive = m.key_alive_uav(mission, pair_id) if pair_id else None
+        self._lock = threading.Lock()
+        self._tracks: list[Received] = []
+        self._pair_plan: Received | None = None
+        self.pair_alive = False
+        self.gcs_alive = False
+        self.counters: dict[str, int] = {}
+        self._logged: set[str] = set()
+        self._session: Any = None
+        self._decls: list[Any] = []
+        self._pub_plan: Any = None
+        self._pub_status: Any = None
+
+    def __enter__(self) -> ZenohLink:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self._session = open_session(self.opts)
+        s = self._session
+        self._decls.append(s.declare_subscriber(self.key_track, self._on_track))
+        if self.key_pair_plan:
+            self._decls.append(s.declare_subscriber(self.key_pair_plan, self._on_pair_plan))
+        self._pub_plan = s.declare_publisher(self.key_own_plan)
+        self._pub_status = s.declare_publisher(self.key_status)
+        self._decls += [self._pub_plan, self._pub_status]
+        lv = s.liveliness()
+        self._decls.append(lv.declare_token(self.key_alive))
+        if self.key_pair_alive:
+            self._decls.append(lv.declare_subscriber(self.key_pair_alive, self._on_pair_alive,
+                                                     history=True))
+        self._decls.append(lv.declare_subscriber(m.key_alive_gcs(self.mission),
+                                                 self._on_gcs_alive, history=True))
+
+    def close(self) -> None:
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception as exc:  # closing must never raise
+                log.debug("undeclare failed: %s", exc)
+        self._decls.clear()
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception as exc:
+                log.debug("session close failed: %s", exc)
+            self._session = None
+
+    # --- counting -------------------------------------------------------------------------
+    def count(self, kind: str, detail: str = "") -> None:
+        with self._lock:
+            self.counters[kind] = self.counters.get(kind, 0) + 1
+            first = kind not in self._logged
+            self._logged.add(kind)
+        if first:
+            log.warning("Zenoh: dropped %s (%s); further ones are only counted", kind, detail)
+
+    def counters_copy(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counters)
+
+    # --- callbacks (Zenoh's threads) ------------------------------------------------------
+    @staticmethod
+    def _payload(sample: Any) -> bytes:
+        return bytes(sample.payload.to_bytes())
+
+    def _on_track(self, sample: Any) -> None:
+        try:
+            msg = m.decode_track(self._payload(sample))
+        except m.PayloadError as exc:
+            self.count(f"track_{exc.kind}", str(exc))
+            return
+        except Exception as exc:  # anything else a hostile payload might trigger
+            self.count("track_error", f"{exc.__class__.__name__}: {exc}")
+            return
+        with self._lock:
+            self._tracks.append(Received(msg, self._now()))
+            del self._tracks[:-8]
+
+    def _on_pair_plan(self, sample: Any) -> None:
+        try:
+            msg = m.decode_plan(self._payload(sample))
+        except m.PayloadError as exc:
+            self.count(f"plan_{exc.kind}", str(exc))
+            return
+        except Exception as exc:
+            self.count("plan_error", f"{exc.__class__.__name__}: {exc}")
+            return
+        if msg.uav_id != self.pair_id:
+            self.count("plan_wrong_uav", f"plan says uav {msg.uav_id!r} on {self.pair_id}'s key")
+            return
+        with self._lock:
+            old = self._pair_plan
+            if old is not None and msg.stamp_s < old.msg.stamp_s:
+                self.counters["plan_old"] = self.counters.get("plan_old", 0) + 1
+                return
+            self._pair_plan = Received(msg, self._now())
+
+    def _on_pair_alive(self, sample: Any) -> None:
+        self.pair_alive = sample.kind == zenoh.SampleKind.PUT
+
+    def _on_gcs_alive(self, sample: Any) -> None:
+        self.gcs_alive = sample.kind == zenoh.SampleKind.PUT
+
+    # --- the loop's side ------------------------------------------------------------------
+    def take_tracks(self) -> list[Received]:
+        """Tracks received since the last call, oldest first."""
+        with self._lock:
+            out, self._tracks = self._tracks, []
+        return out
+
+    def pair_plan(self) -> Received | None:
+        with self._lock:
+            return self._pair_plan
+
+    def publish_plan(self, msg: m.PlanMsg) -> bool:
+        return self._put(self._pub_plan, m.encode_plan(msg), "publish_plan")
+
+    def publish_status(self, msg: m.StatusMsg) -> bool:
+        return self._put(self._pub_status, m.encode_status(msg), "publish_status")
+
+    def _put(self, pub: Any, payload: bytes, what: str) -> bool:
+        if pub is None:
+            return False
+        try:
+            pub.put(payload)
+        except Exception as exc:  # a network hiccup must not stop the flight loop
+            self.count(f"{what}_error", str(exc))
+            return False
+        return True
