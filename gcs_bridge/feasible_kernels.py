@@ -1,0 +1,425 @@
+# mypy: disable-error-code="no-untyped-def"
+"""Compiled (numba) geometry kernels behind :mod:`gcs_bridge.feasible` and
+:mod:`gcs_bridge.orbit`. Pure functions of arrays; no I/O. Angles in radians, lengths in m.
+
+Sections: ``n`` azimuth sections, section ``k`` centred on azimuth ``k * 2 pi / n`` (from east,
+counter-clockwise) and standing for the sector ``[(k - 1/2) d, (k + 1/2) d)``.
+
+Two ways to summarise the buildings a section sees (``mode``):
+- ``MODE_RAY`` (the paper's sampling): the vertical cross-section along the central azimuth;
+  a wall counts at the distance where that ray crosses it.
+- ``MODE_SECTOR`` (conservative): a wall counts at its nearest point inside the whole
+  sector, so nothing between two sampled azimuths is missed and the area is a subset of
+  the true one above the convoy antenna.
+
+Per section the area is described by blockers ``(a, h)``: a building (taller than the convoy
+antenna at ``za``) first met at horizontal distance ``a``. A point at horizontal distance
+``s`` and height ``z`` in the section is shadowed by it iff ``s > a * max(1, (z - za) /
+(h - za))`` (the line from the antenna over the roof edge), so the visible distance at height
+``z`` is ``rho(z) = min(R(z), min_k a_k * max(1, (z - za) / (h_k - za)))`` with ``R`` the
+range circle. Above every building that is ``min(R, (z - za) / M)``, ``M = max_k (h_k - za) /
+a_k`` being the section's horizon slope.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+MODE_RAY = 0
+MODE_SECTOR = 1
+CENTRE_MEAN = 0
+CENTRE_INSCRIBED = 1
+
+# reason codes of the orbit kernel
+OK = 0
+NO_HEIGHT = 1
+TOO_TALL = 2
+# (inside-building / outside-map / not-finite are decided before the kernel)
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, inline="always")
+def _wrap(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+@njit(cache=True, inline="always")
+def _seg_dist(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
+    dx, dy = bx - ax, by - ay
+    ll = dx * dx + dy * dy
+    t = 0.0
+    if ll > 0.0:
+        t = ((px - ax) * dx + (py - ay) * dy) / ll
+        t = min(1.0, max(0.0, t))
+    qx, qy = ax + t * dx - px, ay + t * dy - py
+    return math.sqrt(qx * qx + qy * qy)
+
+
+@njit(cache=True, inline="always")
+def _cell_range(c: float, r: float, g0: float, cs: float, n: int) -> tuple[int, int]:
+    i0 = int(math.floor((c - r - g0) / cs))
+    i1 = int(math.floor((c + r - g0) / cs))
+    return max(i0, 0), min(i1, n - 1)
+
+
+@njit(cache=True)
+def tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    """Tallest building with a wall within horizontal distance ``r`` of (cx, cy)."""
+    best = 0.0
+    ix0, ix1 = _cell_range(cx, r, gx0, cs, nx)
+    iy0, iy1 = _cell_range(cy, r, gy0, cs, ny)
+    for iy in range(iy0, iy1 + 1):
+        ylo = gy0 + iy * cs
+        for ix in range(ix0, ix1 + 1):
+            k = iy * nx + ix
+            if chmax[k] <= best:
+                continue
+            xlo = gx0 + ix * cs
+            fx = max(abs(cx - xlo), abs(cx - xlo - cs))
+            fy = max(abs(cy - ylo), abs(cy - ylo - cs))
+            if fx * fx + fy * fy <= r * r:  # whole cell inside the disc
+                best = chmax[k]
+                continue
+            nxd = max(xlo - cx, 0.0, cx - xlo - cs)
+            nyd = max(ylo - cy, 0.0, cy - ylo - cs)
+            if nxd * nxd + nyd * nyd > r * r:
+                continue
+            for j in range(cstart[k], cstart[k + 1]):
+                e = cedges[j]
+                if eh[e] > best and _seg_dist(cx, cy, x0[e], y0[e], x1[e], y1[e]) <= r:
+                    best = eh[e]
+    return best
+
+
+@njit(cache=True)
+def _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by):
+    """Sections an edge (interior on its left, convoy on its right) touches, with distances.
+
+    Returns (k_first, count, dists) where section ``(k_first + i) % n`` sees the wall at
+    ``dists[i]`` (inf where the ray misses it)."""
+    d = _TWO_PI / n
+    # from the convoy, a front-facing wall runs clockwise from a to b: angles b -> a increase
+    tb = math.atan2(by - cy, bx - cx)
+    ta = math.atan2(ay - cy, ax - cx)
+    span = (ta - tb) % _TWO_PI
+    ex, ey = bx - ax, by - ay
+    el = math.sqrt(ex * ex + ey * ey)
+    # perpendicular distance and the foot's angle (the foot direction is the wall's
+    # outward normal (ey, -ex) reversed, i.e. from the convoy towards the wall)
+    nxv, nyv = -ey / el, ex / el
+    dperp = (ax - cx) * nxv + (ay - cy) * nyv
+    tf = tb + _wrap(math.atan2(nyv, nxv) - tb)
+    lo, hi = tb, tb + span
+    if mode == MODE_RAY:
+        k0 = int(math.ceil(lo / d))
+        k1 = int(math.floor(hi / d))
+    else:
+        k0 = int(math.floor(lo / d + 0.5))
+        k1 = int(math.floor(hi / d + 0.5))
+    cnt = max(k1 - k0 + 1, 0)
+    out = np.empty(cnt)
+    for i in range(cnt):
+        k = k0 + i
+        if mode == MODE_RAY:
+            th = k * d
+        else:
+            slo = max(lo, (k - 0.5) * d)
+            shi = min(hi, (k + 0.5) * d)
+            th = min(max(tf, slo), shi)
+        cs = math.cos(th - tf)
+        out[i] = dperp / cs if cs > 1e-12 else np.inf
+    return k0, cnt, out
+
+
+@njit(cache=True)
+def horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    """Per-section horizon slope M_k = max (h - za) / a over walls within range.
+
+    Walls with slope below ``tau`` everywhere are skipped (they cannot bind above the
+    heights the caller scans)."""
+    m = np.zeros(n)
+    ix0, ix1 = _cell_range(cx, r, gx0, cs, nx)
+    iy0, iy1 = _cell_range(cy, r, gy0, cs, ny)
+    for iy in range(iy0, iy1 + 1):
+        ylo = gy0 + iy * cs
+        for ix in range(ix0, ix1 + 1):
+            k = iy * nx + ix
+            hc = chmax[k] - za
+            if hc <= 0.0:
+                continue
+            xlo = gx0 + ix * cs
+            nxd = max(xlo - cx, 0.0, cx - xlo - cs)
+            nyd = max(ylo - cy, 0.0, cy - ylo - cs)
+            dc = math.sqrt(nxd * nxd + nyd * nyd)
+            if dc > r or hc <= tau * dc:
+                continue
+            for j in range(cstart[k], cstart[k + 1]):
+                e = cedges[j]
+                he = eh[e] - za
+                if he <= 0.0:
+                    continue
+                ax, ay, bx, by = x0[e], y0[e], x1[e], y1[e]
+                # front-facing only: convoy on the right of a -> b
+                if (bx - ax) * (cy - ay) - (by - ay) * (cx - ax) >= 0.0:
+                    continue
+                dmin = _seg_dist(cx, cy, ax, ay, bx, by)
+                if dmin > r or he <= tau * dmin:
+                    continue
+                k0, cnt, dist = _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by)
+                for i in range(cnt):
+                    a = dist[i]
+                    if a <= r:
+                        s = he / max(a, 1e-9)
+                        kk = (k0 + i) % n
+                        if s > m[kk]:
+                            m[kk] = s
+    return m
+
+
+@njit(cache=True)
+def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+    """All (section, distance, height) wall hits within range, for a full FeasibleArea."""
+    cap = 4096
+    ks = np.empty(cap, dtype=np.int64)
+    aa = np.empty(cap)
+    hh = np.empty(cap)
+    cntt = 0
+    ix0, ix1 = _cell_range(cx, r, gx0, cs, nx)
+    iy0, iy1 = _cell_range(cy, r, gy0, cs, ny)
+    for iy in range(iy0, iy1 + 1):
+        for ix in range(ix0, ix1 + 1):
+            k = iy * nx + ix
+            for j in range(cstart[k], cstart[k + 1]):
+                e = cedges[j]
+                if eh[e] <= za:
+                    continue
+                ax, ay, bx, by = x0[e], y0[e], x1[e], y1[e]
+                if (bx - ax) * (cy - ay) - (by - ay) * (cx - ax) >= 0.0:
+                    continue
+                if _seg_dist(cx, cy, ax, ay, bx, by) > r:
+                    continue
+                k0, cnt, dist = _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by)
+                for i in range(cnt):
+                    if dist[i] <= r:
+                        if cntt == cap:
+                            cap *= 2
+                            ks2 = np.empty(cap, dtype=np.int64)
+                            aa2 = np.empty(cap)
+                            hh2 = np.empty(cap)
+                            ks2[:cntt] = ks[:cntt]
+                            aa2[:cntt] = aa[:cntt]
+                            hh2[:cntt] = hh[:cntt]
+                            ks, aa, hh = ks2, aa2, hh2
+                        ks[cntt] = (k0 + i) % n
+                        aa[cntt] = max(dist[i], 1e-9)
+                        hh[cntt] = eh[e]
+                        cntt += 1
+    return ks[:cntt], aa[:cntt], hh[:cntt]
+
+
+@njit(cache=True)
+def _clearance(px, py, cx, cy, rho, n, cosv, sinv):
+    """Signed clearance of (px, py) in the stepped star polygon: distance to the nearest
+    boundary segment, negative if outside. Section k spans its sector at radius rho[k]."""
+    d = _TWO_PI / n
+    best = np.inf
+    for k in range(n):
+        # chord of section k between its sector edges (k -/+ 1/2), then the radial step
+        # at edge k + 1/2 from rho[k] to rho[k + 1]
+        c0, s0 = cosv[2 * k], sinv[2 * k]
+        c1, s1 = cosv[2 * k + 1], sinv[2 * k + 1]
+        r0 = rho[k]
+        r1 = rho[(k + 1) % n]
+        ax, ay = cx + r0 * c0, cy + r0 * s0
+        bx, by = cx + r0 * c1, cy + r0 * s1
+        dd = _seg_dist(px, py, ax, ay, bx, by)
+        if dd < best:
+            best = dd
+        qx, qy = cx + r1 * c1, cy + r1 * s1
+        dd = _seg_dist(px, py, bx, by, qx, qy)
+        if dd < best:
+            best = dd
+    # inside test: the point's section and radius (chord, not arc, so conservative)
+    ang = math.atan2(py - cy, px - cx)
+    k = int(math.floor(ang / d + 0.5)) % n
+    rr = math.hypot(px - cx, py - cy)
+    rel = ang - k * d
+    chord = rho[k] * math.cos(d / 2.0) / max(math.cos(_wrap(rel)), 1e-12)
+    if rr > chord:
+        return -best
+    return best
+
+
+@njit(cache=True)
+def _inscribed(cx, cy, sx, sy, rho, n, cosv, sinv, need):
+    """Hill-climb the clearance from (sx, sy); stop early once ``need`` is reached."""
+    bx, by = sx, sy
+    bc = _clearance(bx, by, cx, cy, rho, n, cosv, sinv)
+    step = 32.0
+    while step >= 0.5:
+        moved = True
+        while moved and bc < need + 5.0:
+            moved = False
+            for di in range(8):
+                ang = di * math.pi / 4.0
+                qx, qy = bx + step * math.cos(ang), by + step * math.sin(ang)
+                qc = _clearance(qx, qy, cx, cy, rho, n, cosv, sinv)
+                if qc > bc:
+                    bx, by, bc = qx, qy, qc
+                    moved = True
+        step *= 0.5
+    return bx, by, bc
+
+
+@njit(cache=True)
+def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode):
+    """Lowest height from ``h0`` in steps of ``dh`` where a circle of radius ``r_d`` about the
+    centre fits in the section polygon (slopes ``m``, all buildings below ``h0``).
+
+    Returns (ok, centre_x, centre_y, height, clearance)."""
+    d = _TWO_PI / n
+    cosv = np.empty(2 * n)
+    sinv = np.empty(2 * n)
+    ux = np.empty(n)
+    uy = np.empty(n)
+    for k in range(n):
+        cosv[2 * k] = math.cos((k - 0.5) * d)
+        sinv[2 * k] = math.sin((k - 0.5) * d)
+        cosv[2 * k + 1] = math.cos((k + 0.5) * d)
+        sinv[2 * k + 1] = math.sin((k + 0.5) * d)
+        ux[k] = math.cos(k * d)
+        uy[k] = math.sin(k * d)
+    rho = np.empty(n)
+    chord = math.cos(d / 2.0)
+    area_need = math.pi * r_d * r_d
+    nsteps = int(math.floor((h_max - h0) / dh + 1e-9)) + 1
+    for i in range(nsteps):
+        h = h0 + i * dh
+        dz = h - za
+        if dz >= r:
+            break
+        rr = math.sqrt(r * r - dz * dz)
+        area = 0.0
+        mx = 0.0
+        my = 0.0
+        for k in range(n):
+            v = rr
+            if m[k] > 0.0:
+                v = min(rr, dz / m[k])
+            rho[k] = v
+            area += v * v
+            mx += v * ux[k]
+            my += v * uy[k]
+        area *= 0.5 * math.sin(d)
+        if area < area_need:
+            continue
+        px, py = cx + mx / n, cy + my / n
+        if centre_mode == CENTRE_INSCRIBED:
+            px, py, clr = _inscribed(cx, cy, px, py, rho, n, cosv, sinv, r_d)
+            if clr < r_d:
+                qx, qy, qc = _inscribed(cx, cy, cx, cy, rho, n, cosv, sinv, r_d)
+                if qc > clr:
+                    px, py, clr = qx, qy, qc
+            if clr >= r_d:
+                return True, px, py, h, clr
+            continue
+        # quick reject on the section vertices (the paper's test), then the full one
+        bad = False
+        r2 = r_d * r_d
+        for k in range(n):
+            vx = cx + rho[k] * chord * ux[k] - px
+            vy = cy + rho[k] * chord * uy[k] - py
+            if vx * vx + vy * vy < r2:
+                bad = True
+                break
+        if bad:
+            continue
+        clr = _clearance(px, py, cx, cy, rho, n, cosv, sinv)
+        if clr >= r_d:
+            return True, px, py, h, clr
+    return False, np.nan, np.nan, np.nan, np.nan
+
+
+@njit(cache=True, parallel=True)
+def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+                 x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    npos = xy.shape[0]
+    out = np.full((npos, 5), np.nan)
+    code = np.zeros(npos, dtype=np.int64)
+    for i in prange(npos):
+        if skip[i]:
+            continue
+        cx, cy = xy[i, 0], xy[i, 1]
+        hb = tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+        out[i, 4] = hb
+        h0 = max(h_min, hb + eps2)
+        if h0 > h_max or h0 - za >= r:
+            code[i] = TOO_TALL
+            continue
+        tau = (h0 - za) / math.sqrt(r * r - (h0 - za) ** 2)
+        m = horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+        ok, px, py, h, _ = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode)
+        if ok:
+            out[i, 0] = px
+            out[i, 1] = py
+            out[i, 2] = h
+            out[i, 3] = r_d
+        else:
+            code[i] = NO_HEIGHT
+    return out, code
+
+
+@njit(cache=True)
+def _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+    dx, dy = px - cx, py - cy
+    if dx * dx + dy * dy < 1e-18:
+        return False
+    ix0 = max(int(math.floor((min(cx, px) - gx0) / cs)), 0)
+    ix1 = min(int(math.floor((max(cx, px) - gx0) / cs)), nx - 1)
+    iy0 = max(int(math.floor((min(cy, py) - gy0) / cs)), 0)
+    iy1 = min(int(math.floor((max(cy, py) - gy0) / cs)), ny - 1)
+    ll = math.sqrt(dx * dx + dy * dy)
+    half = cs * 0.7072
+    for iy in range(iy0, iy1 + 1):
+        ymid = gy0 + (iy + 0.5) * cs
+        for ix in range(ix0, ix1 + 1):
+            xmid = gx0 + (ix + 0.5) * cs
+            # skip cells far from the segment's line
+            if abs((xmid - cx) * dy - (ymid - cy) * dx) / ll > half:
+                continue
+            k = iy * nx + ix
+            for j in range(cstart[k], cstart[k + 1]):
+                e = cedges[j]
+                ex, ey = x1[e] - x0[e], y1[e] - y0[e]
+                den = dx * ey - dy * ex
+                if abs(den) < 1e-15:
+                    continue
+                qx, qy = x0[e] - cx, y0[e] - cy
+                t = (qx * ey - qy * ex) / den
+                if t <= 0.0 or t >= 1.0:
+                    continue
+                u = (qx * dy - qy * dx) / den
+                if u < 0.0 or u > 1.0:
+                    continue
+                if cz + t * (pz - cz) < eh[e]:
+                    return True
+    return False
+
+
+@njit(cache=True, parallel=True)
+def visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+    """Exact LOS + range from (cx, cy, cz) to each point; ``roof`` = height of the tallest
+    footprint containing each point (0 if none)."""
+    npts = pts.shape[0]
+    out = np.zeros(npts, dtype=np.bool_)
+    for i in prange(npts):
+        px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
+        ddx, ddy, ddz = px - cx, py - cy, pz - cz
+        if ddx * ddx + ddy * ddy + ddz * ddz > r * r or pz < 0.0 or pz < roof[i]:
+            continue
+        out[i] = not _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
+    return out

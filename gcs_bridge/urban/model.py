@@ -1,0 +1,226 @@
+"""The urban map: extruded building footprints in the local ENU frame, with a spatial index.
+
+Heights are above the street (z = 0 is ground level; the map is flat-ground). Footprints are
+shapely polygons (holes allowed); every ring is oriented so that the building's interior is
+on the LEFT of each edge (exteriors counter-clockwise, holes clockwise), which lets the
+visibility kernels skip walls that face away from the convoy.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+from shapely.geometry import Polygon
+from shapely.geometry.polygon import orient
+
+from companion.frames import GeoOrigin
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: side of the square cells of the edge index (m)
+INDEX_CELL_M = 16.0
+
+
+@dataclass(frozen=True, slots=True)
+class Building:
+    """One extruded footprint: ``polygon`` (local metres) from z = 0 up to ``height_m``."""
+
+    id: str
+    height_m: float
+    polygon: Polygon
+
+
+@dataclass(frozen=True, slots=True)
+class EdgeIndex:
+    """All footprint walls as arrays, bucketed into square cells (CSR).
+
+    ``x0, y0, x1, y1`` wall end points (building interior on the left), ``height_m`` the
+    wall's building height, ``building`` its building index. ``cell_start``/``cell_edges``:
+    the walls whose bounding box touches cell (ix, iy) are
+    ``cell_edges[cell_start[k]:cell_start[k+1]]`` with ``k = iy * nx + ix``; ``cell_hmax``
+    is the tallest wall per cell. The grid starts at (``gx0``, ``gy0``).
+    """
+
+    x0: FloatArray
+    y0: FloatArray
+    x1: FloatArray
+    y1: FloatArray
+    height_m: FloatArray
+    building: IntArray
+    gx0: float
+    gy0: float
+    cell_m: float
+    nx: int
+    ny: int
+    cell_start: IntArray
+    cell_edges: IntArray
+    cell_hmax: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class UrbanMap:
+    """Buildings, the WGS84 origin of the local frame (if known), bounds and a content hash.
+
+    ``bounds`` = (xmin, ymin, xmax, ymax) of the mapped area (the declared window if the file
+    gives one, else the buildings' extent). ``map_hash`` is a SHA-256 of the geometry,
+    heights and origin (not of formatting, key order or properties), so orbit tables can
+    refuse a different map.
+    """
+
+    buildings: tuple[Building, ...]
+    origin: GeoOrigin | None
+    bounds: tuple[float, float, float, float]
+    source: str = "<memory>"
+    warnings: tuple[str, ...] = ()
+    properties: dict[str, object] = field(default_factory=dict)
+    map_hash: str = field(init=False)
+    max_height_m: float = field(init=False)
+    heights_m: FloatArray = field(init=False, repr=False)
+    index: EdgeIndex = field(init=False, repr=False)
+    tree: shapely.STRtree = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.buildings:
+            raise ValueError("an UrbanMap needs at least one building")
+        oriented = tuple(
+            Building(b.id, float(b.height_m), orient(b.polygon, 1.0)) for b in self.buildings
+        )
+        object.__setattr__(self, "buildings", oriented)
+        heights = np.array([b.height_m for b in oriented], dtype=float)
+        object.__setattr__(self, "heights_m", heights)
+        object.__setattr__(self, "max_height_m", float(heights.max()))
+        object.__setattr__(self, "map_hash", _hash(oriented, self.origin))
+        object.__setattr__(self, "index", _build_index(oriented, self.bounds))
+        object.__setattr__(self, "tree", shapely.STRtree([b.polygon for b in oriented]))
+
+    @property
+    def n_buildings(self) -> int:
+        return len(self.buildings)
+
+    def building_at(self, xy: FloatArray) -> IntArray:
+        """Index of a building whose footprint contains each (N, 2) point (edges count), or -1."""
+        pts = np.atleast_2d(np.asarray(xy, dtype=float))
+        out = np.full(len(pts), -1, dtype=np.int64)
+        if len(pts) == 0:
+            return out
+        geoms = shapely.points(pts[:, 0], pts[:, 1])
+        pi, bi = self.tree.query(geoms, predicate="intersects")
+        # keep the tallest containing building per point
+        order = np.argsort(self.heights_m[bi], kind="stable")
+        out[pi[order]] = bi[order]
+        return out
+
+    def roof_above(self, xy: FloatArray) -> FloatArray:
+        """Height of the tallest footprint containing each point (0 where none)."""
+        b = self.building_at(xy)
+        h = np.zeros(len(b))
+        h[b >= 0] = self.heights_m[b[b >= 0]]
+        return h
+
+    def with_heights(self, heights_m: FloatArray) -> UrbanMap:
+        """The same footprints with other heights (for what-if studies and tests)."""
+        hs = np.asarray(heights_m, dtype=float)
+        if hs.shape != (self.n_buildings,) or not np.all(np.isfinite(hs)) or np.any(hs < 0):
+            raise ValueError("heights must be one finite, non-negative value per building")
+        blds = tuple(Building(b.id, float(h), b.polygon) for b, h in zip(self.buildings, hs))
+        return UrbanMap(blds, self.origin, self.bounds, self.source, self.warnings, self.properties)
+
+    def contains_xy(self, xy: FloatArray) -> NDArray[np.bool_]:
+        """Whether each (N, 2) point lies inside the mapped bounds."""
+        p = np.atleast_2d(np.asarray(xy, dtype=float))
+        x0, y0, x1, y1 = self.bounds
+        return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+
+
+def _hash(buildings: tuple[Building, ...], origin: GeoOrigin | None) -> str:
+    items = []
+    for b in buildings:
+        rings = [b.polygon.exterior, *b.polygon.interiors]
+        items.append(
+            [
+                round(b.height_m, 3),
+                [np.round(np.asarray(r.coords), 3).tolist() for r in rings],
+            ]
+        )
+    items.sort(key=lambda it: json.dumps(it))
+    org = None if origin is None else [origin.lat_deg, origin.lon_deg, origin.alt_m]
+    blob = json.dumps({"v": 1, "origin": org, "buildings": items}, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _build_index(buildings: tuple[Building, ...], bounds: tuple[float, float, float, float]) -> EdgeIndex:
+    xs0, ys0, xs1, ys1, hs, bs = [], [], [], [], [], []
+    for i, b in enumerate(buildings):
+        for ring in (b.polygon.exterior, *b.polygon.interiors):
+            c = np.asarray(ring.coords, dtype=float)
+            xs0.append(c[:-1, 0])
+            ys0.append(c[:-1, 1])
+            xs1.append(c[1:, 0])
+            ys1.append(c[1:, 1])
+            n = len(c) - 1
+            hs.append(np.full(n, b.height_m))
+            bs.append(np.full(n, i, dtype=np.int64))
+    x0, y0 = np.concatenate(xs0), np.concatenate(ys0)
+    x1, y1 = np.concatenate(xs1), np.concatenate(ys1)
+    h, bi = np.concatenate(hs), np.concatenate(bs)
+    cs = INDEX_CELL_M
+    gx0 = min(float(np.minimum(x0, x1).min()), bounds[0]) - cs
+    gy0 = min(float(np.minimum(y0, y1).min()), bounds[1]) - cs
+    gx1 = max(float(np.maximum(x0, x1).max()), bounds[2]) + cs
+    gy1 = max(float(np.maximum(y0, y1).max()), bounds[3]) + cs
+    nx = int(np.ceil((gx1 - gx0) / cs))
+    ny = int(np.ceil((gy1 - gy0) / cs))
+    ix0 = np.floor((np.minimum(x0, x1) - gx0) / cs).astype(np.int64)
+    ix1 = np.floor((np.maximum(x0, x1) - gx0) / cs).astype(np.int64)
+    iy0 = np.floor((np.minimum(y0, y1) - gy0) / cs).astype(np.int64)
+    iy1 = np.floor((np.maximum(y0, y1) - gy0) / cs).astype(np.int64)
+    cells, items = [], []
+    for e in range(len(x0)):
+        for iy in range(iy0[e], iy1[e] + 1):
+            for ix in range(ix0[e], ix1[e] + 1):
+                if ix1[e] == ix0[e] or iy1[e] == iy0[e] or _seg_hits_box(
+                    x0[e], y0[e], x1[e], y1[e], gx0 + ix * cs, gy0 + iy * cs, cs
+                ):
+                    cells.append(iy * nx + ix)
+                    items.append(e)
+    cells_a = np.asarray(cells, dtype=np.int64)
+    items_a = np.asarray(items, dtype=np.int64)
+    order = np.argsort(cells_a, kind="stable")
+    cells_a, items_a = cells_a[order], items_a[order]
+    counts = np.bincount(cells_a, minlength=nx * ny)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
+    hmax = np.zeros(nx * ny)
+    np.maximum.at(hmax, cells_a, h[items_a])
+    return EdgeIndex(x0, y0, x1, y1, h, bi, gx0, gy0, cs, nx, ny, start, items_a, hmax)
+
+
+def _seg_hits_box(ax: float, ay: float, bx: float, by: float, x0: float, y0: float, cs: float) -> bool:
+    """Liang-Barsky: does segment a-b touch the square [x0, x0+cs] x [y0, y0+cs] (1 mm slack)?"""
+    eps = 1e-3
+    t0, t1 = 0.0, 1.0
+    dx, dy = bx - ax, by - ay
+    for p, q in (
+        (-dx, ax - (x0 - eps)),
+        (dx, (x0 + cs + eps) - ax),
+        (-dy, ay - (y0 - eps)),
+        (dy, (y0 + cs + eps) - ay),
+    ):
+        if p == 0.0:
+            if q < 0.0:
+                return False
+            continue
+        t = q / p
+        if p < 0.0:
+            t0 = max(t0, t)
+        else:
+            t1 = min(t1, t)
+        if t0 > t1:
+            return False
+    return True
