@@ -1,0 +1,1 @@
+"""The operator monitor: a Zenoh-fed state model and a self-contained local web page."""

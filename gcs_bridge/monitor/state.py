@@ -1,0 +1,263 @@
+"""What the operator monitor knows, built only from Zenoh payloads (pure: no I/O).
+
+Every payload is validated with the contract's decoders; a bad one is counted by kind and
+dropped. Ages are measured on the monitor's own clock from when a message was received
+(mission stamps may be simulator time), and anything older than ``stale_s`` is reported
+stale. The relay chain is a graph search: nodes GCS, every UAV with a fresh position, and
+the convoy; an edge wherever ``link(a, b)`` (LOS and range, ``gcs_bridge.feasible``) holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from companion import messages as m
+from companion.clock import Clock
+
+#: link(a_xyz, b_xyz) -> True where the two points can talk (LOS within range)
+LinkFn = Callable[[tuple[float, float, float], tuple[float, float, float]], bool]
+
+TRAIL_MAX = 240
+FAILURE_WORDS = ("fail", "overrun", "error", "bad", "timeout", "lost", "drop")
+
+
+@dataclass(slots=True)
+class UavView:
+    status: m.StatusMsg | None = None
+    status_rx_s: float = -math.inf
+    plan: m.PlanMsg | None = None
+    plan_rx_s: float = -math.inf
+    alive: bool | None = None
+    trail: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=TRAIL_MAX))
+
+
+class MonitorState:
+    def __init__(
+        self,
+        clock: Clock,
+        *,
+        stale_s: float = 3.0,
+        gcs_xyz: tuple[float, float, float] | None = None,
+        convoy_antenna_m: float = 2.0,
+        link: LinkFn | None = None,
+        link_note: str = "",
+    ) -> None:
+        self.clock = clock
+        self.stale_s = stale_s
+        self.gcs_xyz = gcs_xyz
+        self.convoy_antenna_m = convoy_antenna_m
+        self.link = link
+        self.link_note = link_note
+        self.track: m.ConvoyTrackMsg | None = None
+        self.track_rx_s = -math.inf
+        self.uavs: dict[str, UavView] = {}
+        self.gcs_alive: bool | None = None
+        self.relay_point: dict[str, Any] | None = None
+        self.relay_rx_s = -math.inf
+        self.bad: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    # --- ingest (called from Zenoh callbacks) ---------------------------------------------
+    def _uav(self, uav_id: str) -> UavView:
+        if uav_id not in self.uavs:
+            if len(self.uavs) >= 32:
+                raise m.PayloadError("size", "more than 32 UAVs")
+            self.uavs[uav_id] = UavView()
+        return self.uavs[uav_id]
+
+    def on_track(self, payload: bytes) -> None:
+        try:
+            msg = m.decode_track(payload)
+        except m.PayloadError as exc:
+            self.bad[f"track/{exc.kind}"] += 1
+            return
+        with self._lock:
+            self.track, self.track_rx_s = msg, self.clock.now()
+            self.received["track"] += 1
+
+    def on_status(self, key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode_status(payload)
+            if key and not key.endswith(f"/uav/{msg.uav_id}/status"):
+                raise m.PayloadError("field", f"uav_id {msg.uav_id!r} does not match key {key}")
+        except m.PayloadError as exc:
+            self.bad[f"status/{exc.kind}"] += 1
+            return
+        with self._lock:
+            try:
+                u = self._uav(msg.uav_id)
+            except m.PayloadError as exc:
+                self.bad[f"status/{exc.kind}"] += 1
+                return
+            u.status, u.status_rx_s = msg, self.clock.now()
+            if msg.position_m is not None:
+                u.trail.append(msg.position_m)
+            self.received["status"] += 1
+
+    def on_plan(self, key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode_plan(payload)
+            if key and not key.endswith(f"/uav/{msg.uav_id}/plan"):
+                raise m.PayloadError("field", f"uav_id {msg.uav_id!r} does not match key {key}")
+        except m.PayloadError as exc:
+            self.bad[f"plan/{exc.kind}"] += 1
+            return
+        with self._lock:
+            try:
+                u = self._uav(msg.uav_id)
+            except m.PayloadError as exc:
+                self.bad[f"plan/{exc.kind}"] += 1
+                return
+            u.plan, u.plan_rx_s = msg, self.clock.now()
+            self.received["plan"] += 1
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        with self._lock:
+            if key.endswith("/alive/gcs"):
+                self.gcs_alive = alive
+                return
+            _head, sep, uav_id = key.rpartition("/alive/uav/")
+            if sep and uav_id and "/" not in uav_id:
+                try:
+                    self._uav(uav_id).alive = alive
+                except m.PayloadError:
+                    self.bad["liveliness/size"] += 1
+
+    def on_relay_point(self, payload: bytes) -> None:
+        from gcs_bridge.relay_point import RelayPointError, decode_relay_point
+
+        try:
+            rp = decode_relay_point(payload)
+        except RelayPointError:
+            self.bad["relay/field"] += 1
+            return
+        with self._lock:
+            self.relay_point, self.relay_rx_s = rp.as_dict(), self.clock.now()
+
+    # --- snapshot -----------------------------------------------------------------------
+    def _age(self, rx_s: float, now: float) -> float | None:
+        return None if not math.isfinite(rx_s) else max(0.0, now - rx_s)
+
+    def _chain(self, now: float) -> dict[str, Any]:
+        if self.link is None:
+            return {"state": "unknown", "why": self.link_note or "no LOS model loaded", "path": []}
+        if self.gcs_xyz is None:
+            return {"state": "unknown", "why": "GCS position not given (--gcs X,Y,Z)", "path": []}
+        if self.track is None or now - self.track_rx_s > self.stale_s:
+            return {"state": "unknown", "why": "no fresh convoy track", "path": []}
+        c = self.track.recent[-1]
+        nodes: dict[str, tuple[float, float, float]] = {"GCS": self.gcs_xyz}
+        for uid, u in sorted(self.uavs.items()):
+            s = u.status
+            if s is not None and s.position_m is not None and now - u.status_rx_s <= self.stale_s:
+                nodes[uid] = s.position_m
+        nodes["convoy"] = (c.x_m, c.y_m, self.convoy_antenna_m)
+        names = list(nodes)
+        links: list[list[str]] = []
+        adj: dict[str, list[str]] = {n: [] for n in names}
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                if self.link(nodes[a], nodes[b]):
+                    adj[a].append(b)
+                    adj[b].append(a)
+                    links.append([a, b])
+        prev: dict[str, str | None] = {"GCS": None}
+        queue = ["GCS"]
+        while queue:
+            n = queue.pop(0)
+            for nb in adj[n]:
+                if nb not in prev:
+                    prev[nb] = n
+                    queue.append(nb)
+        path: list[str] = []
+        if "convoy" in prev:
+            k: str | None = "convoy"
+            while k is not None:
+                path.append(k)
+                k = prev[k]
+            path.reverse()
+        ok = bool(path)
+        stale_uavs = [uid for uid in self.uavs if uid not in nodes]
+        why = "" if ok else "no LOS/range path from the GCS to the convoy"
+        if not ok and stale_uavs:
+            why += f" (stale or unplaced: {', '.join(sorted(stale_uavs))})"
+        return {"state": "connected" if ok else "broken", "why": why, "path": path, "links": links}
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            now = self.clock.now()
+            track: dict[str, Any] | None = None
+            if self.track is not None:
+                t = self.track
+                age = self._age(self.track_rx_s, now)
+                track = {
+                    "seq": t.seq, "stamp_s": t.stamp_s, "fix_ok": t.fix_ok, "source": t.source,
+                    "recent": [[p.x_m, p.y_m] for p in t.recent],
+                    "planned": [[p.x_m, p.y_m] for p in t.planned],
+                    "age_s": age, "stale": age is None or age > self.stale_s,
+                }
+            uavs: list[dict[str, Any]] = []
+            for uid, u in sorted(self.uavs.items()):
+                s = u.status
+                sage = self._age(u.status_rx_s, now)
+                page = self._age(u.plan_rx_s, now)
+                failures = {k: v for k, v in (s.counters.items() if s else ())
+                            if v and any(w in k.lower() for w in FAILURE_WORDS)}
+                uavs.append({
+                    "id": uid,
+                    "alive": u.alive,
+                    "state": s.state if s else None, "reason": s.reason if s else "",
+                    "autopilot": s.autopilot if s else "", "mode": s.mode if s else "",
+                    "position": list(s.position_m) if s and s.position_m else None,
+                    "course_rad": s.course_rad if s else None,
+                    "orbit": list(s.orbit) if s and s.orbit else None,
+                    "in_area": s.in_area if s else None,
+                    "leaves_area_in_horizon": s.leaves_area_in_horizon if s else None,
+                    "solve_ms": s.solve_ms if s else None,
+                    "counters": dict(s.counters) if s else {},
+                    "failures": failures,
+                    "trail": [list(p) for p in u.trail],
+                    "plan": [[p.x_m, p.y_m, p.z_m] for p in u.plan.points] if u.plan else [],
+                    "status_age_s": sage, "plan_age_s": page,
+                    "stale": sage is None or sage > self.stale_s,
+                    "plan_stale": page is None or page > self.stale_s,
+                })
+            rage = self._age(self.relay_rx_s, now)
+            chain = self._chain(now)
+            return {
+                "now_s": now, "stale_s": self.stale_s, "track": track, "uavs": uavs,
+                "gcs": {"alive": self.gcs_alive,
+                        "position": list(self.gcs_xyz) if self.gcs_xyz else None},
+                "relay_point": None if self.relay_point is None else
+                {**self.relay_point, "age_s": rage, "stale": rage is None or rage > 10 * self.stale_s},
+                "chain": chain,
+                "bad": dict(self.bad), "received": dict(self.received),
+            }
+
+    def snapshot_json(self) -> bytes:
+        return json.dumps(self.snapshot(), allow_nan=False, default=_jsonable).encode("utf-8")
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def exact_link(umap: Any, r_com_max_m: float) -> LinkFn:
+    """The ground-truth link test: LOS through the map's buildings and range (feasible)."""
+    from gcs_bridge.feasible import exact_visible
+
+    def link(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
+        return bool(exact_visible(umap, np.asarray(a, float), np.asarray([b], float), r_com_max_m)[0])
+
+    return link

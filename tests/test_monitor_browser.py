@@ -1,0 +1,175 @@
+"""The operator page in a real headless browser (Debian's chromium, driven by Playwright):
+it loads, draws the map's buildings, and updates when messages arrive over a real Zenoh
+session on 127.0.0.1; stale data turns stale. Also `relay-gcs monitor` as its own process."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from companion import messages as m
+from companion.clock import ManualClock
+from companion.params import load_default_params
+from companion.zenoh_session import ZenohOptions, open_session
+from gcs_bridge.monitor.server import MonitorServer, ZenohFeed, map_json
+from gcs_bridge.monitor.state import MonitorState, exact_link
+from gcs_bridge.urban import load_default_map
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
+        pytest.skip("Debian chromium is not installed (run `make system-deps` as root)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("the playwright python package is not installed")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _put_until(session, key: str, payload: bytes, page, selector_js: str, timeout_s: float = 15.0) -> None:
+    """Publish (repeatedly, while the Zenoh link comes up) until the page shows the effect."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        session.put(key, payload)
+        try:
+            page.wait_for_function(selector_js, timeout=400)
+            return
+        except Exception:  # playwright TimeoutError: publish again
+            continue
+    raise AssertionError(f"page never satisfied {selector_js}")
+
+
+def test_page_draws_buildings_and_follows_zenoh(browser):
+    umap = load_default_map()
+    params = load_default_params()
+    clock = ManualClock(1000.0)
+    gcs = (60.0, 60.0, 10.0)
+    st = MonitorState(clock, stale_s=3.0, gcs_xyz=gcs, link=exact_link(umap, params.feasible.r_com_max_m))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    mission = "browser"
+    with open_session(ZenohOptions(mode="peer", listen=(ep,))) as mon_s, open_session(
+        ZenohOptions(mode="peer", connect=(ep,))
+    ) as uav_s, MonitorServer(st, map_json(umap), port=0) as srv:
+        feed = ZenohFeed(mon_s, mission, st)
+        page = browser.new_page(viewport={"width": 1400, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        requests: list[str] = []
+        page.on("request", lambda r: requests.append(r.url))
+        page.goto(srv.url)
+        page.wait_for_function("window.monitorDebug && window.monitorDebug.updates > 0", timeout=15000)
+        n = page.evaluate("window.monitorDebug.buildingsDrawn")
+        assert n == umap.n_buildings == 853
+        # the canvas really has building pixels on it (not just a counter)
+        painted = page.evaluate("""() => { const c = document.getElementById('map');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let k = 0;
+            for (let i = 0; i < d.length; i += 16) if (d[i] > 60) k++; return k / (d.length / 16); }""")
+        assert painted > 0.05
+        assert page.inner_text("#uavnotes") == "no companion has reported yet"
+        assert page.inner_text("#chain").strip().lower() == "unknown"
+
+        # a convoy track and an engaged companion arrive over Zenoh
+        tr = m.ConvoyTrackMsg(1, 10.0, (m.TrackPoint(9.0, 300.0, 200.0), m.TrackPoint(10.0, 305.0, 200.0)),
+                              (m.TrackPoint(11.0, 310.0, 200.0),), True, "route:test")
+        _put_until(uav_s, m.key_track(mission), m.encode_track(tr), page,
+                   "document.getElementById('convoy').innerText.includes('fix ok')")
+        stat = m.StatusMsg("u1", 1, 10.0, "engaged", autopilot="ardupilot", mode="GUIDED",
+                           position_m=(250.0, 150.0, 70.0), course_rad=0.5,
+                           orbit=(280.0, 180.0, 70.0, 45.0), in_area=True, leaves_area_in_horizon=False,
+                           solve_ms=42.0, counters={"solver_fail": 1})
+        _put_until(uav_s, m.key_status(mission, "u1"), m.encode_status(stat), page,
+                   "document.querySelector('#uav-u1 .state') && "
+                   "document.querySelector('#uav-u1 .state').innerText === 'engaged'")
+        assert page.inner_text("#uav-u1 .solve") == "42 ms"
+        assert page.inner_text("#uav-u1 .in_area") == "yes"
+        assert "solver_fail=1" in page.inner_text("#uavs")
+        chain = st.snapshot()["chain"]["state"]
+        assert chain in ("connected", "broken")
+        page.wait_for_function(f"document.getElementById('chain').innerText.toLowerCase() === '{chain}'",
+                               timeout=5000)
+
+        # the companion degrades; a malformed status is counted, not shown
+        uav_s.put(m.key_status(mission, "u1"), b"{garbage")
+        deg = m.StatusMsg("u1", 2, 11.0, "degraded", reason="solver overrun: LVFG this cycle",
+                          position_m=(252.0, 151.0, 70.0))
+        _put_until(uav_s, m.key_status(mission, "u1"), m.encode_status(deg), page,
+                   "document.querySelector('#uav-u1 .state').innerText === 'degraded'")
+        assert "solver overrun" in page.inner_text("#uavs")
+        page.wait_for_function("document.getElementById('counts').innerText.includes('status/json=1')",
+                               timeout=5000)
+        assert "STALE" not in page.inner_text("#uav-u1")
+
+        # nothing more arrives: the monitor's clock moves on, and the page says stale
+        clock.advance(10.0)
+        page.wait_for_function("document.getElementById('uav-u1').innerText.includes('STALE')", timeout=5000)
+        page.wait_for_function("document.getElementById('convoy').innerText.includes('STALE')", timeout=5000)
+        page.wait_for_function("document.getElementById('chain').innerText.toLowerCase() === 'unknown'",
+                               timeout=5000)
+        feed.close()
+        page.close()
+    assert not errors, errors
+    assert all(u.startswith(srv.url) for u in requests), [u for u in requests if not u.startswith(srv.url)]
+
+
+def test_monitor_command_as_a_process(browser):
+    """`relay-gcs monitor` in its own process: the page loads from it and shows a track."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from gcs_bridge.cli import main; sys.exit(main())",
+         "monitor", "--port", "0", "--mission", "proc", "--gcs", "60,60", "--listen", ep,
+         "--duration", "60"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "operator monitor for mission 'proc' on http://127.0.0.1:" in line, proc.stderr.read() if proc.poll() else line
+        url = line.split(" on ", 1)[1].split(" ", 1)[0]
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function("window.monitorDebug && window.monitorDebug.buildingsDrawn === 853", timeout=15000)
+        with open_session(ZenohOptions(mode="peer", connect=(ep,))) as s:
+            tr = m.ConvoyTrackMsg(1, 1.0, (m.TrackPoint(1.0, 400.0, 300.0),), (), False, "nmea:udp (GPS fix lost)")
+            _put_until(s, m.key_track("proc"), m.encode_track(tr), page,
+                       "document.getElementById('convoy').innerText.includes('FIX LOST')")
+        with urllib.request.urlopen(url + "api/state", timeout=5) as r:
+            snap = json.loads(r.read())
+        assert snap["gcs"]["position"] == [60.0, 60.0, 10.0] and snap["track"]["fix_ok"] is False
+        page.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_monitor_command_bad_input(capsys):
+    from gcs_bridge.cli import main
+
+    assert main(["monitor", "--gcs", "1,2,3,4"]) == 2
+    assert "must be X,Y or X,Y,Z" in capsys.readouterr().err
+    assert main(["monitor", "--map", "/nonexistent.geojson"]) == 2
+    assert "cannot read map file" in capsys.readouterr().err

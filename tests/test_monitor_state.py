@@ -1,0 +1,169 @@
+"""The monitor's state model (validation, staleness, relay-chain graph) and its HTTP edge."""
+
+from __future__ import annotations
+
+import json
+import re
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from companion import messages as m
+from companion.clock import ManualClock
+from gcs_bridge.monitor.server import STATIC, MonitorServer, map_json
+from gcs_bridge.monitor.state import MonitorState, exact_link
+from gcs_bridge.relay_point import RelayPoint, encode_relay_point
+from gcs_bridge.urban import Building, UrbanMap
+
+
+def wall_map() -> UrbanMap:
+    """One 40 m tall wall at x = 100..110 between a GCS at x = 0 and a convoy at x = 200."""
+    wall = Polygon([(100, -100), (110, -100), (110, 100), (100, 100)])
+    low = Polygon([(300, 0), (320, 0), (320, 20), (300, 20)])
+    return UrbanMap((Building("wall", 40.0, wall), Building("low", 5.0, low)), None, (-50, -150, 350, 150))
+
+
+def status(uid: str, seq: int, **kw) -> bytes:
+    base = dict(uav_id=uid, seq=seq, stamp_s=float(seq), state="engaged")
+    base.update(kw)
+    return m.encode_status(m.StatusMsg(**base))
+
+
+def track(seq: int, x: float, y: float, fix_ok: bool = True) -> bytes:
+    return m.encode_track(m.ConvoyTrackMsg(seq, float(seq), (m.TrackPoint(float(seq), x, y),),
+                                           (m.TrackPoint(seq + 1.0, x + 5, y),), fix_ok, "test"))
+
+
+KEY = "convoy-relay/t/uav/{}/status"
+
+
+def test_bad_payloads_are_counted_and_dropped():
+    st = MonitorState(ManualClock())
+    st.on_status(KEY.format("u1"), b"{nope")
+    st.on_status(KEY.format("u1"), status("u1", 1, state="flying"))
+    st.on_status(KEY.format("u2"), status("u1", 1))  # id does not match the key
+    st.on_track(b'{"schema":"convoy-relay/convoy-track","version":9}')
+    st.on_plan("convoy-relay/t/uav/u1/plan", b"[]")
+    st.on_relay_point(b'{"schema":"x"}')
+    snap = st.snapshot()
+    assert snap["uavs"] == [] and snap["track"] is None
+    assert snap["bad"] == {"status/json": 1, "status/field": 2, "track/version": 1, "plan/json": 1,
+                           "relay/field": 1}
+
+
+def test_status_trail_plan_staleness_and_failures():
+    clock = ManualClock(100.0)
+    st = MonitorState(clock, stale_s=3.0)
+    for i in range(5):
+        st.on_status(KEY.format("u1"), status("u1", i + 1, position_m=(i * 10.0, 0.0, 60.0),
+                                              solve_ms=40.0 + i, in_area=True,
+                                              counters={"solver_fail": 2, "ticks": 9, "overruns": 0}))
+        clock.advance(0.5)
+    plan = m.PlanMsg("u1", 1, 1.0, tuple(m.PlanPoint(1.0 + k, k, 0.0, 60.0) for k in range(6)))
+    st.on_plan("convoy-relay/t/uav/u1/plan", m.encode_plan(plan))
+    st.on_liveliness("convoy-relay/t/alive/uav/u1", True)
+    st.on_liveliness("convoy-relay/t/alive/gcs", True)
+    s = st.snapshot()
+    (u,) = s["uavs"]
+    assert u["state"] == "engaged" and u["solve_ms"] == 44.0 and u["alive"] is True
+    assert len(u["trail"]) == 5 and u["trail"][-1] == [40.0, 0.0, 60.0]
+    assert len(u["plan"]) == 6 and not u["stale"] and not u["plan_stale"]
+    assert u["failures"] == {"solver_fail": 2}  # failure-like counters only, non-zero only
+    assert u["status_age_s"] == pytest.approx(0.5) and s["gcs"]["alive"] is True
+    clock.advance(5.0)
+    st.on_liveliness("convoy-relay/t/alive/uav/u1", False)
+    u = st.snapshot()["uavs"][0]
+    assert u["stale"] and u["plan_stale"] and u["alive"] is False
+    json.loads(st.snapshot_json())  # strict JSON (no NaN)
+
+
+def test_track_flags_and_staleness():
+    clock = ManualClock()
+    st = MonitorState(clock, stale_s=2.0)
+    st.on_track(track(1, 10.0, 20.0, fix_ok=False))
+    t = st.snapshot()["track"]
+    assert t["fix_ok"] is False and t["recent"] == [[10.0, 20.0]] and t["planned"] == [[15.0, 20.0]]
+    assert not t["stale"]
+    clock.advance(2.5)
+    assert st.snapshot()["track"]["stale"]
+
+
+def _range_only(a, b):
+    return float(np.linalg.norm(np.subtract(a, b))) <= 300.0
+
+
+def test_chain_graph_finds_a_path_through_uavs():
+    clock = ManualClock()
+    st = MonitorState(clock, gcs_xyz=(0.0, 0.0, 10.0), link=_range_only)
+    assert st.snapshot()["chain"]["state"] == "unknown"  # no track yet
+    st.on_track(track(1, 600.0, 0.0))
+    ch = st.snapshot()["chain"]
+    assert ch["state"] == "broken" and "no LOS/range path" in ch["why"]
+    st.on_status(KEY.format("u2"), status("u2", 1, position_m=(550.0, 0.0, 60.0)))
+    assert st.snapshot()["chain"]["state"] == "broken"  # u2 reaches the convoy, not the GCS
+    st.on_status(KEY.format("relay"), status("relay", 1, position_m=(280.0, 0.0, 60.0)))
+    ch = st.snapshot()["chain"]
+    assert ch["state"] == "connected" and ch["path"] == ["GCS", "relay", "u2", "convoy"]
+    clock.advance(10.0)
+    st.on_track(track(2, 600.0, 0.0))  # UAV positions now stale: they do not count
+    ch = st.snapshot()["chain"]
+    assert ch["state"] == "broken" and "stale or unplaced: relay, u2" in ch["why"]
+    assert MonitorState(clock, link=_range_only).snapshot()["chain"]["why"].startswith("GCS position")
+    assert MonitorState(clock).snapshot()["chain"]["why"] == "no LOS model loaded"
+
+
+def test_chain_uses_the_real_los_model():
+    umap = wall_map()
+    st = MonitorState(ManualClock(), gcs_xyz=(0.0, 0.0, 10.0), link=exact_link(umap, 300.0))
+    st.on_track(track(1, 200.0, 0.0))
+    assert st.snapshot()["chain"]["state"] == "broken"  # the wall blocks GCS - convoy
+    st.on_status(KEY.format("u1"), status("u1", 1, position_m=(105.0, 0.0, 30.0)))  # inside the wall
+    assert st.snapshot()["chain"]["state"] == "broken"
+    st.on_status(KEY.format("u1"), status("u1", 2, position_m=(105.0, 0.0, 80.0)))  # above it
+    assert st.snapshot()["chain"]["path"] == ["GCS", "u1", "convoy"]
+
+
+def test_relay_point_is_shown():
+    st = MonitorState(ManualClock())
+    rp = RelayPoint(100.0, 50.0, 60.0, 45.0, 0.8, (0.0, 0.0, 10.0), "case1")
+    st.on_relay_point(encode_relay_point(rp))
+    got = st.snapshot()["relay_point"]
+    assert got["x_m"] == 100.0 and got["coverage"] == 0.8 and not got["stale"]
+
+
+def _get(url: str) -> tuple[int, bytes, str]:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return r.status, r.read(), r.headers["Content-Type"]
+    except urllib.error.HTTPError as e:
+        return e.code, b"", ""
+
+
+def test_http_server_serves_page_map_and_state():
+    umap = wall_map()
+    st = MonitorState(ManualClock())
+    st.on_status(KEY.format("u1"), status("u1", 1))
+    with MonitorServer(st, map_json(umap), port=0, title="t<est>") as srv:
+        assert srv.url.startswith("http://127.0.0.1:")
+        code, body, ctype = _get(srv.url)
+        assert code == 200 and ctype.startswith("text/html") and b"/static/monitor.js" in body
+        code, body, _ = _get(srv.url + "api/map")
+        mp = json.loads(body)
+        assert len(mp["buildings"]) == 2 and mp["buildings"][0]["h"] == 40.0
+        assert mp["bounds"] == [-50, -150, 350, 150]
+        code, body, _ = _get(srv.url + "api/state")
+        assert json.loads(body)["uavs"][0]["id"] == "u1"
+        assert _get(srv.url + "static/monitor.js")[0] == 200
+        assert _get(srv.url + "static/monitor.css")[2].startswith("text/css")
+        for bad in ("static/../state.py", "static/nope.js", "static/index.py", "etc/passwd"):
+            assert _get(srv.url + bad)[0] == 404
+
+
+def test_page_is_self_contained():
+    for f in STATIC.iterdir():
+        text = f.read_text()
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), f"{f.name} loads from the network"
+        assert "<script src=\"http" not in text and "@import" not in text
