@@ -127,6 +127,8 @@ class Companion:
         log_file: TextIO | None = None,
         stream_hz: float = 10.0,
         cost_timer: Callable[[], float] | None = None,
+        expect_pair: bool = True,
+        on_tick: Callable[[Decision], object] | None = None,
     ) -> None:
         self.p = params
         self.uav_id = uav_id
@@ -141,6 +143,8 @@ class Companion:
         self.log_file = log_file
         self.stream_period_s = 1.0 / stream_hz
         self.cost_timer = cost_timer
+        self.expect_pair = expect_pair
+        self.on_tick = on_tick
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
         self.counters = LoopCounters()
@@ -243,7 +247,7 @@ class Companion:
             track_age_s=age,
             have_orbit=lookup is not None,
             orbit_now_valid=now_valid,
-            pair_ok=pair is not None,
+            pair_ok=pair is not None or not self.expect_pair,
         )
         d = self.supervisor.step(obs)
         sent: list[Sent] = []
@@ -281,6 +285,8 @@ class Companion:
             self.counters.tick_cost_s.append(self.cost_timer() - c0)
         self._log_line(t0, elapsed, d, state, lookup, out, sent, age)
         self.last_decision = d
+        if self.on_tick is not None:
+            self.on_tick(d)
         return d
 
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
@@ -395,7 +401,7 @@ class Companion:
         if sent:
             rec["sent"] = [{"kind": s.kind, **{k: round(v, 4) for k, v in s.values.items()},
                             **({"clamped": list(s.clamped)} if s.clamped else {})} for s in sent]
-        self.log_file.write(json.dumps(rec, allow_nan=False, default=str) + "\n")
+        self.log_file.write(json.dumps(_finite(rec), allow_nan=False, default=str) + "\n")
         self.log_file.flush()
 
     # --- pacing ---------------------------------------------------------------------------
@@ -424,6 +430,17 @@ class Companion:
             except Exception as exc:
                 log.warning("stream failed: %s", exc)
             self.clock.sleep_until(min(next_tick, now + self.stream_period_s))
+
+
+def _finite(x: Any) -> Any:
+    """JSON-safe: non-finite floats become null (a NaN command is logged, not a crash)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _fixed_lookup(o: Orbit, n: int) -> OrbitLookup:

@@ -86,6 +86,7 @@ def test_prime_hold_release_and_refusals(params):
     ad.hold(Orbit(10.0, 20.0, 90.0, 45.0), px4_state(), 2.0)
     (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     (mode,) = port.of("command_long", mav.MAV_CMD_DO_SET_MODE)
+    assert (rep[7], rep[8]) == ORIGIN.enu_to_mavlink((10.0, 20.0, 90.0))[:2]
     assert mode[2:5] == (1.0, 4.0, 3.0)  # AUTO.LOITER = PX4 Hold
     assert ad.stream(px4_state(), 2.1) == []
     with pytest.raises(CommandRefused):

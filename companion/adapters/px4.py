@@ -114,7 +114,7 @@ class Px4Adapter:
         self._cmd = None
         if self._prime_pos is None:
             self._prime_pos = (state.x_m, state.y_m, state.z_m)
-        if now_s - self._last_stream_s < self.stream_period_s:
+        if now_s - self._last_stream_s < 0.95 * self.stream_period_s:
             return []
         self._last_stream_s = now_s
         return [self._send_position(self._prime_pos, (0.0, 0.0, 0.0), TYPE_MASK_POS_ONLY, [])]
@@ -142,7 +142,7 @@ class Px4Adapter:
     def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]:
         """The 10-20 Hz setpoint between solves (nothing without a command or a state)."""
         cmd = self._cmd
-        if cmd is None or state is None or now_s - self._last_stream_s < self.stream_period_s:
+        if cmd is None or state is None or now_s - self._last_stream_s < 0.95 * self.stream_period_s:
             return []
         if now_s - self._t_cmd > 2.0:  # no fresh command for 2 s: stop (PX4 fails safe)
             self._cmd = None

@@ -1,0 +1,251 @@
+"""``relay-companion run``: the flight program.
+
+Validates every input (params, table, MAVLink connection, ids, Zenoh config, origin, log
+paths) before it touches a link, then: opens MAVLink (own heartbeat, comp 191) and Zenoh,
+waits for the autopilot, and runs the 2 Hz loop until SIGINT/SIGTERM, ``--duration`` or
+``--max-ticks``. Exit codes: 0 done, 2 bad input, 3 no autopilot within ``--wait-autopilot``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from companion import messages as m
+from companion.adapters import make_adapter
+from companion.adapters.ardupilot import CLIMBS, TURNS
+from companion.adapters.px4 import METHODS
+from companion.clock import Clock, ExternalClock, MonotonicClock
+from companion.frames import GeoOrigin
+from companion.guidance import Guidance
+from companion.loop import Companion
+from companion.lvfg import Lvfg
+from companion.mavlink_link import LinkConfigError, MavlinkLink, parse_connection
+from companion.orbit_table import OrbitTable, TableError
+from companion.params import ParamsError, default_params_path, load_params
+from companion.watchdog import Watchdog
+from companion.zenoh_link import ZenohLink
+from companion.zenoh_session import (
+    ZenohConfigError,
+    add_zenoh_arguments,
+    build_config,
+    options_from_args,
+)
+
+log = logging.getLogger("companion.run")
+
+
+class InputError(ValueError):
+    pass
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default=None, help="TOML parameter file (default: params/default.toml)")
+    p.add_argument("--table", required=True, help="orbit table file (from relay-gcs tables)")
+    p.add_argument("--expected-map-hash", default=None,
+                   help="refuse a table not built for this map hash")
+    p.add_argument("--mavlink", required=True, metavar="CONN",
+                   help="autopilot link: udpin:H:P, udpout:H:P, tcp:H:P, tcpin:H:P, "
+                        "/dev/ttyX,BAUD (MAVSDK spellings udpin://H:P etc. accepted)")
+    p.add_argument("--target-system", type=int, default=None,
+                   help="autopilot system id (default: the first autopilot heard)")
+    p.add_argument("--uav-id", required=True, help="this UAV's id (a Zenoh key chunk)")
+    p.add_argument("--pair-id", default=None, help="the pair UAV's id (omit to fly alone)")
+    add_zenoh_arguments(p)
+    p.add_argument("--orbits", default="table", choices=["table", "exact"],
+                   help="orbit source; only 'table' runs on the board ('exact' needs the "
+                        "ground-side geometry)")
+    p.add_argument("--origin", default=None, metavar="LAT,LON[,ALT]",
+                   help="WGS84 origin of the map's local frame (default: from the table)")
+    p.add_argument("--clock", default="monotonic", choices=["monotonic", "telemetry"],
+                   help="monotonic in flight; telemetry (autopilot boot time) in SITL")
+    p.add_argument("--guidance", default="nmpc", choices=["nmpc", "lvfg"])
+    p.add_argument("--ardupilot-turn", default="roll", choices=list(TURNS))
+    p.add_argument("--ardupilot-climb", default="altitude", choices=list(CLIMBS))
+    p.add_argument("--px4-method", default="attitude", choices=list(METHODS))
+    p.add_argument("--px4-stream-hz", type=float, default=10.0)
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="per-tick JSON lines ('-' = stdout; default: none)")
+    p.add_argument("--tlog", default=None, metavar="PATH", help="also write a MAVLink .tlog")
+    p.add_argument("--wait-autopilot", type=float, default=0.0, metavar="S",
+                   help="give up (exit 3) without an autopilot after S wall seconds (0: never)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+                   help="stop after S seconds on the loop's clock (0: run until signalled)")
+    p.add_argument("--max-ticks", type=int, default=0, help="stop after N ticks (0: no limit)")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def _origin(text: str | None, table: OrbitTable) -> GeoOrigin:
+    if text is None:
+        meta = table.header.get("meta", {})
+        o = meta.get("origin") if isinstance(meta, dict) else None
+        if not isinstance(o, dict):
+            raise InputError(f"{table.path}: the table carries no map origin; give --origin "
+                             "LAT,LON[,ALT] (the map's WGS84 origin)")
+        try:
+            return GeoOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{table.path}: bad origin in the table header ({exc})") from None
+    parts = text.split(",")
+    try:
+        vals = [float(v) for v in parts]
+    except ValueError:
+        raise InputError(f"--origin {text!r}: expected LAT,LON[,ALT] numbers") from None
+    if len(vals) not in (2, 3):
+        raise InputError(f"--origin {text!r}: expected LAT,LON[,ALT]")
+    try:
+        return GeoOrigin(*vals)
+    except ValueError as exc:
+        raise InputError(f"--origin {text!r}: {exc}") from None
+
+
+def _check(args: argparse.Namespace) -> dict[str, Any]:
+    """Everything validated, nothing opened but the table (read-only)."""
+    try:
+        params = load_params(args.params or default_params_path())
+    except ParamsError as exc:
+        raise InputError(str(exc)) from None
+    if args.orbits == "exact":
+        raise InputError("--orbits exact is not available on the board (it needs the ground-"
+                         "side geometry, gcs_bridge); build a table with relay-gcs and pass it")
+    for what, ident in (("--uav-id", args.uav_id), ("--pair-id", args.pair_id)):
+        if ident is not None:
+            try:
+                m.key_plan(params.mission.name, ident)
+            except ValueError as exc:
+                raise InputError(f"{what}: {exc}") from None
+    if args.pair_id is not None and args.pair_id == args.uav_id:
+        raise InputError(f"--pair-id {args.pair_id!r} is this UAV's own id")
+    try:
+        spec = parse_connection(args.mavlink)
+    except LinkConfigError as exc:
+        raise InputError(str(exc)) from None
+    if args.target_system is not None and not 1 <= args.target_system <= 255:
+        raise InputError(f"--target-system {args.target_system} not in 1..255")
+    if not 2.5 < args.px4_stream_hz <= 50:
+        raise InputError(f"--px4-stream-hz {args.px4_stream_hz} must be in (2.5, 50]")
+    zopts = options_from_args(args)
+    try:
+        build_config(zopts)
+    except ZenohConfigError as exc:
+        raise InputError(str(exc)) from None
+    for what, path in (("--log", args.log), ("--tlog", args.tlog)):
+        if path and path != "-" and not Path(path).resolve().parent.is_dir():
+            raise InputError(f"{what} {path}: its folder does not exist")
+    if args.duration < 0 or args.max_ticks < 0 or args.wait_autopilot < 0:
+        raise InputError("--duration, --max-ticks and --wait-autopilot must be >= 0")
+    try:
+        table = OrbitTable.load(args.table, expected_map_hash=args.expected_map_hash)
+    except TableError as exc:
+        raise InputError(str(exc)) from None
+    try:
+        origin = _origin(args.origin, table)
+    except InputError:
+        table.close()
+        raise
+    return {"params": params, "spec": spec, "zopts": zopts, "table": table, "origin": origin}
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = _check(args)
+    except InputError as exc:
+        print(f"relay-companion run: {exc}", file=sys.stderr)
+        return 2
+    params, table = cfg["params"], cfg["table"]
+    telemetry = args.clock == "telemetry"
+    clock: Clock
+    if telemetry:
+        ext = ExternalClock(wall_timeout_s=params.companion.mavlink_timeout_s)
+        clock, offset = ext, 0.0
+    else:
+        ext = None
+        clock, offset = MonotonicClock(), time.time() - time.monotonic()
+    guidance: Guidance
+    if args.guidance == "nmpc":
+        from companion.nmpc import Nmpc  # CasADi build: only when asked for
+
+        guidance = Nmpc(params)
+    else:
+        guidance = Lvfg(params)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    log_out: TextIO | None = None
+    with contextlib.ExitStack() as stack:
+        stack.callback(table.close)
+        if args.log == "-":
+            log_out = sys.stdout
+        elif args.log:
+            log_out = stack.enter_context(Path(args.log).open("a", encoding="utf-8"))
+        wd = stack.enter_context(Watchdog.from_environ())
+        link = stack.enter_context(MavlinkLink(
+            cfg["spec"], clock=clock, origin=cfg["origin"],
+            timeout_s=params.companion.mavlink_timeout_s, target_system=args.target_system,
+            tlog_path=args.tlog, on_time=ext.set if ext is not None else None,
+            use_telemetry_time=telemetry,
+        ))
+        link.start()
+        log.info("MAVLink %s open; waiting for the autopilot", cfg["spec"])
+        t_wait = time.monotonic()
+        while not stop.is_set() and not (link.autopilot and not link.silent()):
+            if args.wait_autopilot and time.monotonic() - t_wait > args.wait_autopilot:
+                print(f"relay-companion run: no autopilot on {cfg['spec']} within "
+                      f"{args.wait_autopilot:g} s", file=sys.stderr)
+                return 3
+            stop.wait(0.1)
+        if stop.is_set():
+            return 0
+        log.info("autopilot: %s (system %s)", link.autopilot, link.decoder.target_system)
+        zl = stack.enter_context(ZenohLink(cfg["zopts"], mission=params.mission.name,
+                                           uav_id=args.uav_id, pair_id=args.pair_id,
+                                           now=lambda: clock.now() + offset))
+
+        def factory(kind: str) -> Any:
+            return make_adapter(kind, link, params, cfg["origin"],
+                                ardupilot_turn=args.ardupilot_turn,
+                                ardupilot_climb=args.ardupilot_climb,
+                                px4_method=args.px4_method, px4_stream_hz=args.px4_stream_hz)
+
+        comp = Companion(
+            params, uav_id=args.uav_id, orbits=table, guidance=guidance, fallback=Lvfg(params),
+            link=link, make_adapter=factory, clock=clock, bus=zl, mission_offset_s=offset,
+            log_file=log_out, stream_hz=args.px4_stream_hz, cost_timer=time.perf_counter,
+            expect_pair=args.pair_id is not None,
+            on_tick=lambda d: wd.tick(f"{args.uav_id}: {d.text}"),
+        )
+        t_end = clock.now() + args.duration if args.duration else None
+        if t_end is not None:
+            def stop_at_end() -> None:
+                while not stop.is_set():
+                    if clock.now() >= t_end:
+                        stop.set()
+                    stop.wait(0.05)
+
+            threading.Thread(target=stop_at_end, daemon=True).start()
+        wd.ready(f"{args.uav_id}: flying with {link.autopilot}")
+        log.info("loop running (%s clock, %s guidance)", args.clock, guidance.name)
+        comp.run(stop, max_ticks=args.max_ticks or None)
+        wd.stopping()
+        summary = {"uav_id": args.uav_id, "state": comp.supervisor.state.value,
+                   "counters": comp.counters.flat(), "mavlink": link.counters,
+                   "zenoh": zl.counters_copy(), "transitions": comp.supervisor.transitions}
+        print(json.dumps(summary), file=sys.stderr)
+        with contextlib.suppress(Exception):
+            link.statustext(4, f"relay {args.uav_id}: companion stopped")
+    return 0
