@@ -6,7 +6,9 @@ from collections.abc import Sequence
 
 from companion.cliutil import dispatch
 
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "vehicle": ("sim.commands.vehicle_cmd", "run emulated vehicles (JSBSim + ArduPlane/PX4 MAVLink emulator)"),
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

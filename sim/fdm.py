@@ -1,0 +1,315 @@
+"""JSBSim wrapper: load our aircraft, set initial conditions, trim, step, wind and gusts.
+
+SI units at this boundary (JSBSim works in feet/slugs inside). The JSBSim root directory is
+this ``sim/`` folder: ``sim/aircraft/<name>/<name>.xml`` with the engine and propeller files
+in ``sim/aircraft/<name>/Engines/``.
+
+Controls are normalised: aileron +1 rolls right, elevator +1 is trailing edge down (nose
+down), rudder +1 yaws left (JSBSim's rudder-pos-rad sign), throttle 0..1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jsbsim
+
+SIM_DIR = Path(__file__).resolve().parent
+DEFAULT_AIRCRAFT = "relay_uav"
+FT = 0.3048
+G = 9.80665
+DEFAULT_DT_S = 1.0 / 120.0
+
+_TURB_SEVERITY = {"none": 0, "light": 3, "moderate": 4, "severe": 6}
+
+
+class FdmError(RuntimeError):
+    """JSBSim could not load, initialise or trim the model; the message says what."""
+
+
+@dataclass(frozen=True, slots=True)
+class Wind:
+    """Scenario wind. ``from_deg``: the direction the wind blows FROM (clockwise from north).
+
+    ``turbulence``: "none", "light", "moderate" or "severe" (JSBSim's MIL-F-8785C Dryden
+    model, ``turb-type`` 3, with ``windspeed_at_20ft`` = the steady speed, at least 3 m/s).
+    A cosine gust is triggered with :meth:`Fdm.cosine_gust`.
+    """
+
+    speed_m_s: float = 0.0
+    from_deg: float = 0.0
+    turbulence: str = "none"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed_m_s) and 0.0 <= self.speed_m_s <= 30.0):
+            raise ValueError(f"wind speed {self.speed_m_s!r} m/s must be in 0..30")
+        if not math.isfinite(self.from_deg):
+            raise ValueError(f"wind direction {self.from_deg!r} is not finite")
+        if self.turbulence not in _TURB_SEVERITY:
+            raise ValueError(
+                f"turbulence {self.turbulence!r} must be one of {', '.join(_TURB_SEVERITY)}"
+            )
+
+    @property
+    def ned_m_s(self) -> tuple[float, float, float]:
+        """Air-mass velocity (NED): blowing towards from_deg + 180."""
+        to = math.radians(self.from_deg + 180.0)
+        return self.speed_m_s * math.cos(to), self.speed_m_s * math.sin(to), 0.0
+
+    @staticmethod
+    def parse(text: str) -> Wind:
+        """``"SPEED[,FROM_DEG[,TURBULENCE]]"``, e.g. ``"5,270,light"``."""
+        parts = [p.strip() for p in text.split(",") if p.strip()]
+        if not parts or len(parts) > 3:
+            raise ValueError(f"wind {text!r}: expected SPEED[,FROM_DEG[,TURBULENCE]]")
+        try:
+            speed = float(parts[0])
+            frm = float(parts[1]) if len(parts) > 1 else 0.0
+        except ValueError as exc:
+            raise ValueError(f"wind {text!r}: speed and direction must be numbers") from exc
+        return Wind(speed, frm, parts[2] if len(parts) > 2 else "none")
+
+
+@dataclass(frozen=True, slots=True)
+class FdmState:
+    t_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    alt_agl_m: float
+    v_north_m_s: float
+    v_east_m_s: float
+    v_down_m_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float  # true heading, clockwise from north
+    p_rad_s: float
+    q_rad_s: float
+    r_rad_s: float
+    airspeed_m_s: float  # true airspeed
+    alpha_rad: float
+    beta_rad: float
+    throttle: float
+    rpm: float
+
+    @property
+    def groundspeed_m_s(self) -> float:
+        return math.hypot(self.v_north_m_s, self.v_east_m_s)
+
+    @property
+    def course_rad(self) -> float:
+        """Course over ground, clockwise from north (radians, -pi..pi)."""
+        return math.atan2(self.v_east_m_s, self.v_north_m_s)
+
+    @property
+    def climb_m_s(self) -> float:
+        return -self.v_down_m_s
+
+
+@dataclass(frozen=True, slots=True)
+class Trim:
+    airspeed_m_s: float
+    elevator: float
+    throttle: float
+    aileron: float
+    alpha_rad: float
+    pitch_rad: float
+
+
+_PROPS = (
+    "simulation/sim-time-sec", "position/lat-geod-deg", "position/long-gc-deg",
+    "position/h-sl-ft", "position/h-agl-ft", "velocities/v-north-fps", "velocities/v-east-fps",
+    "velocities/v-down-fps", "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+    "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec", "velocities/vt-fps",
+    "aero/alpha-rad", "aero/beta-rad", "fcs/throttle-pos-norm", "propulsion/engine/propeller-rpm",
+)
+
+
+class Fdm:
+    """One JSBSim instance. Use as a context manager (``with Fdm() as f:``)."""
+
+    def __init__(self, aircraft: str = DEFAULT_AIRCRAFT, dt_s: float = DEFAULT_DT_S) -> None:
+        if not (0.001 <= dt_s <= 0.05):
+            raise FdmError(f"JSBSim step {dt_s!r} s must be in 0.001..0.05")
+        if not (SIM_DIR / "aircraft" / aircraft / f"{aircraft}.xml").is_file():
+            raise FdmError(f"no aircraft {aircraft!r} under {SIM_DIR / 'aircraft'}")
+        self.aircraft = aircraft
+        self.dt_s = dt_s
+        self._f = jsbsim.FGFDMExec(str(SIM_DIR), None)
+        self._f.set_debug_level(0)
+        self._f.set_engine_path(f"aircraft/{aircraft}/Engines")
+        if not self._f.load_model(aircraft):
+            raise FdmError(f"JSBSim could not load aircraft {aircraft!r}")
+        self._f.set_dt(dt_s)
+        self._get: Callable[..., float] = self._f.get_property_value
+        self._set: Callable[..., Any] = self._f.set_property_value
+        self._ground_m = 0.0
+
+    def __enter__(self) -> Fdm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._get = self._set = _closed  # JSBSim frees on garbage collection
+
+    # --- initial conditions ----------------------------------------------------------------
+    def reset(
+        self,
+        lat_deg: float,
+        lon_deg: float,
+        alt_amsl_m: float,
+        heading_deg: float,
+        airspeed_m_s: float,
+        ground_amsl_m: float = 0.0,
+        *,
+        alpha_rad: float = 0.0,
+        elevator: float = 0.0,
+        throttle: float = 0.0,
+        roll_rad: float = 0.0,
+    ) -> None:
+        """Put the aircraft at a point, level, with a given true airspeed and controls."""
+        for name, v in (("lat", lat_deg), ("lon", lon_deg), ("alt", alt_amsl_m),
+                        ("heading", heading_deg), ("airspeed", airspeed_m_s)):
+            if not math.isfinite(v):
+                raise FdmError(f"initial {name} {v!r} is not finite")
+        s = self._set
+        self._ground_m = ground_amsl_m
+        s("ic/terrain-elevation-ft", ground_amsl_m / FT)
+        s("ic/lat-geod-deg", lat_deg)
+        s("ic/long-gc-deg", lon_deg)
+        s("ic/h-sl-ft", alt_amsl_m / FT)
+        s("ic/psi-true-deg", heading_deg)
+        s("ic/alpha-rad", alpha_rad)
+        s("ic/beta-rad", 0.0)
+        s("ic/phi-rad", roll_rad)
+        s("ic/gamma-rad", 0.0)
+        s("ic/vt-fps", airspeed_m_s / FT)
+        s("ic/p-rad_sec", 0.0)
+        s("ic/q-rad_sec", 0.0)
+        s("ic/r-rad_sec", 0.0)
+        self.set_controls(0.0, elevator, 0.0, throttle)
+        s("propulsion/set-running", -1)
+        if not self._f.run_ic():
+            raise FdmError("JSBSim rejected the initial conditions")
+        s("position/terrain-elevation-asl-ft", ground_amsl_m / FT)
+
+    # --- wind --------------------------------------------------------------------------------
+    def set_wind(self, wind: Wind) -> None:
+        n, e, d = wind.ned_m_s
+        s = self._set
+        s("atmosphere/wind-north-fps", n / FT)
+        s("atmosphere/wind-east-fps", e / FT)
+        s("atmosphere/wind-down-fps", d / FT)
+        sev = _TURB_SEVERITY[wind.turbulence]
+        if sev:
+            s("atmosphere/turb-type", 3)
+            s("atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps", max(wind.speed_m_s, 3.0) / FT)
+            s("atmosphere/turbulence/milspec/severity", sev)
+        else:
+            s("atmosphere/turb-type", 0)
+
+    def cosine_gust(self, magnitude_m_s: float, direction_ned: tuple[float, float, float],
+                    rise_s: float = 1.0, steady_s: float = 2.0, fall_s: float = 1.0) -> None:
+        """A (1 - cos) gust in the local NED frame, starting now."""
+        if not (math.isfinite(magnitude_m_s) and abs(magnitude_m_s) <= 30.0):
+            raise FdmError(f"gust magnitude {magnitude_m_s!r} m/s must be within +-30")
+        s = self._set
+        s("atmosphere/cosine-gust/startup-duration-sec", rise_s)
+        s("atmosphere/cosine-gust/steady-duration-sec", steady_s)
+        s("atmosphere/cosine-gust/end-duration-sec", fall_s)
+        s("atmosphere/cosine-gust/magnitude-ft_sec", magnitude_m_s / FT)
+        s("atmosphere/cosine-gust/frame", 3)  # 3 = local NED
+        s("atmosphere/cosine-gust/X-velocity-ft_sec", direction_ned[0])
+        s("atmosphere/cosine-gust/Y-velocity-ft_sec", direction_ned[1])
+        s("atmosphere/cosine-gust/Z-velocity-ft_sec", direction_ned[2])
+        s("atmosphere/cosine-gust/start", 1)
+
+    # --- stepping ------------------------------------------------------------------------------
+    def set_controls(self, aileron: float, elevator: float, rudder: float, throttle: float) -> None:
+        s = self._set
+        s("fcs/aileron-cmd-norm", _clip(aileron, -1.0, 1.0))
+        s("fcs/elevator-cmd-norm", _clip(elevator, -1.0, 1.0))
+        s("fcs/rudder-cmd-norm", _clip(rudder, -1.0, 1.0))
+        s("fcs/throttle-cmd-norm", _clip(throttle, 0.0, 1.0))
+
+    def step(self, n: int = 1) -> None:
+        run = self._f.run
+        for _ in range(n):
+            if not run():
+                raise FdmError("JSBSim stopped")
+
+    def state(self) -> FdmState:
+        g = self._get
+        v = [g(p) for p in _PROPS]
+        if not all(math.isfinite(x) for x in v):
+            raise FdmError("JSBSim state is not finite (the model diverged)")
+        return FdmState(
+            t_s=v[0], lat_deg=v[1], lon_deg=v[2], alt_amsl_m=v[3] * FT, alt_agl_m=v[4] * FT,
+            v_north_m_s=v[5] * FT, v_east_m_s=v[6] * FT, v_down_m_s=v[7] * FT,
+            roll_rad=v[8], pitch_rad=v[9], yaw_rad=_wrap(v[10]),
+            p_rad_s=v[11], q_rad_s=v[12], r_rad_s=v[13], airspeed_m_s=v[14] * FT,
+            alpha_rad=v[15], beta_rad=v[16], throttle=v[17], rpm=v[18],
+        )
+
+    def prop(self, name: str) -> float:
+        """Raw JSBSim property (for tests and diagnostics)."""
+        return float(self._get(name))
+
+    # --- trim ----------------------------------------------------------------------------------
+    def trim_level(self, airspeed_m_s: float, alt_amsl_m: float = 200.0,
+                   lat_deg: float = 51.9, lon_deg: float = 4.45, heading_deg: float = 0.0) -> Trim:
+        """Wings-level, constant-altitude trim at a true airspeed.
+
+        JSBSim's own trim does not converge with the brushless-motor propeller model (it sees
+        "udot not trimmable"), so this settles the aircraft with slow integral loops on
+        elevator (flight-path angle) and throttle (airspeed), averages the last second, and
+        re-initialises the aircraft exactly at those controls and angle of attack.
+        """
+        if not (5.0 <= airspeed_m_s <= 40.0):
+            raise FdmError(f"trim airspeed {airspeed_m_s!r} m/s outside 5..40")
+        alpha, elev, thr, ail = 0.0, -0.1, 0.3, 0.0
+        self.reset(lat_deg, lon_deg, alt_amsl_m, heading_deg, airspeed_m_s,
+                   alpha_rad=alpha, elevator=elev, throttle=thr)
+        n = int(round(40.0 / self.dt_s))
+        avg = int(round(3.0 / self.dt_s))
+        acc = [0.0] * 5
+        for i in range(n):
+            st = self.state()
+            gamma = math.asin(_clip(st.climb_m_s / max(st.airspeed_m_s, 1.0), -1.0, 1.0))
+            # elevator: nose-up command is negative; drive gamma and pitch rate to zero
+            elev += self.dt_s * (1.5 * gamma + 0.3 * (st.alt_amsl_m - alt_amsl_m) / 20.0)
+            elev_cmd = elev + 0.3 * st.q_rad_s + 0.8 * gamma
+            thr = _clip(thr + self.dt_s * 0.08 * (airspeed_m_s - st.airspeed_m_s), 0.0, 1.0)
+            ail += self.dt_s * (-0.5 * st.roll_rad)
+            ail_cmd = ail - 1.0 * st.roll_rad - 0.1 * st.p_rad_s
+            self.set_controls(ail_cmd, elev_cmd, 0.0, thr)
+            self.step()
+            if i >= n - avg:
+                for k, x in enumerate((elev_cmd, thr, ail_cmd, st.alpha_rad, 1.0)):
+                    acc[k] += x
+        elev, thr, ail, alpha = (a / acc[4] for a in acc[:4])
+        st = self.state()
+        if abs(st.airspeed_m_s - airspeed_m_s) > 1.0 or abs(st.climb_m_s) > 0.5:
+            raise FdmError(f"trim at {airspeed_m_s} m/s did not settle "
+                           f"(airspeed {st.airspeed_m_s:.1f} m/s, climb {st.climb_m_s:.2f} m/s)")
+        # leave the aircraft in its settled state with the controls frozen at the trim values
+        self.set_controls(ail, elev, 0.0, thr)
+        return Trim(airspeed_m_s, elev, thr, ail, alpha, st.pitch_rad)
+
+
+def _closed(*_a: object) -> float:
+    raise FdmError("the JSBSim instance is closed")
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
