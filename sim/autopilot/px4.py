@@ -12,7 +12,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from sim.autopilot.core import Cmd, LoiterTarget, Vehicle, clamp_airspeed, cmd_from, euler_from_quaternion
+from sim.autopilot.core import (
+    Cmd,
+    LoiterTarget,
+    Vehicle,
+    clamp_airspeed,
+    cmd_from,
+    euler_from_quaternion,
+)
 from sim.autopilot.loops import Demand, clip, wrap_pi
 from sim.fdm import FdmState
 
