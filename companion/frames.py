@@ -164,3 +164,15 @@ def course_and_path_angle(v_enu_m_s: ArrayLike) -> tuple[float, float]:
     v = np.asarray(v_enu_m_s, dtype=float)
     horiz = math.hypot(float(v[0]), float(v[1]))
     return math.atan2(float(v[1]), float(v[0])), math.atan2(float(v[2]), max(horiz, 1e-9))
+
+
+def course_rate_to_roll(turn_rate_rad_s: float, speed_m_s: float) -> float:
+    """Paper course rate (CCW from above positive) -> aircraft roll angle (rad, right wing down
+    positive, as MAVLink's ATTITUDE/SET_ATTITUDE_TARGET use it) of the coordinated turn.
+    A left (CCW) turn needs a negative roll: roll = -atan(v w / g)."""
+    return -math.atan(speed_m_s * turn_rate_rad_s / G_M_S2)
+
+
+def roll_to_course_rate(roll_rad: float, speed_m_s: float) -> float:
+    """Inverse of :func:`course_rate_to_roll`: -g tan(roll) / v."""
+    return -G_M_S2 * math.tan(roll_rad) / max(speed_m_s, 1e-3)

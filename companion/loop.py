@@ -129,6 +129,7 @@ class Companion:
         cost_timer: Callable[[], float] | None = None,
         expect_pair: bool = True,
         on_tick: Callable[[Decision], object] | None = None,
+        approach_m: float | None = None,
     ) -> None:
         self.p = params
         self.uav_id = uav_id
@@ -144,6 +145,11 @@ class Companion:
         self.stream_period_s = 1.0 / stream_hz
         self.cost_timer = cost_timer
         self.expect_pair = expect_pair
+        # Far from the orbit the 3 s NMPC horizon cannot plan the way there: LVFG (globally
+        # convergent) flies the approach, the NMPC takes over inside half that distance.
+        n_ts = params.nmpc.horizon * params.nmpc.ts_s
+        self.approach_m = approach_m if approach_m is not None else 2.0 * params.uav.v0_m_s * n_ts
+        self.approaching = False
         self.on_tick = on_tick
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
@@ -292,14 +298,23 @@ class Companion:
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
                pair: PairPlan | None) -> GuidanceOutput | None:
         inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair)
-        for g in (self.guidance, self.fallback):
+        c = lookup.centre_xy_m[0]
+        far = abs(math.hypot(state.x_m - float(c[0]), state.y_m - float(c[1]))
+                  - self.p.orbit.r_d_m)
+        far = max(far, abs(state.z_m - float(lookup.height_m[0])))
+        if not math.isfinite(far) or far > self.approach_m:
+            self.approaching = True
+        elif far < 0.5 * self.approach_m:
+            self.approaching = False
+        laws = (self.fallback,) if self.approaching else (self.guidance, self.fallback)
+        for g in laws:
             try:
                 out = g.step(inp)
             except Exception as exc:  # a broken solver must not crash the loop: next law
                 self.counters.guidance_errors += 1
                 log.warning("guidance %s raised %s: %s", g.name, exc.__class__.__name__, exc)
                 continue
-            if g is self.fallback and out.status == GuidanceStatus.OK:
+            if g is self.fallback and out.status == GuidanceStatus.OK and not self.approaching:
                 out = GuidanceOutput(out.plan, out.command, GuidanceStatus.FALLBACK_LVFG,
                                      out.solve_time_s, out.iterations, out.cost, out.detail)
             k = out.status.value
@@ -396,7 +411,7 @@ class Companion:
             c = out.command
             rec["cmd"] = [round(v, 3) for v in (c.airspeed_m_s, c.turn_rate_rad_s,
                                                 c.climb_rate_m_s)]
-            rec["guidance"] = out.status.value
+            rec["guidance"] = "approach" if self.approaching else out.status.value
             rec["solve_ms"] = round(out.solve_time_s * 1e3, 2)
         if sent:
             rec["sent"] = [{"kind": s.kind, **{k: round(v, 4) for k, v in s.values.items()},

@@ -37,6 +37,12 @@ log = logging.getLogger("companion.mavlink")
 mav = mavutil.mavlink
 
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+STREAM_RATES_HZ = {
+    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    mav.MAVLINK_MSG_ID_VFR_HUD: 5.0,
+    mav.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0,
+}
 
 
 class LinkConfigError(ValueError):
@@ -162,6 +168,7 @@ class MavlinkLink:
         self._last_heartbeat_rx_s = -math.inf
         self.reconnects = 0
         self.open_errors = 0
+        self._streams_requested = False
 
     # --- lifetime -------------------------------------------------------------------------
     def __enter__(self) -> MavlinkLink:
@@ -186,6 +193,7 @@ class MavlinkLink:
             if self.spec.kind == "tcp":
                 kwargs["retries"] = 0
             self._conn = mavutil.mavlink_connection(self.spec.pymavlink_device(), **kwargs)
+            self._streams_requested = False
             if self.tlog_path is not None and self._tlog is None:
                 self._tlog = self.tlog_path.open("ab")
         self.send_heartbeat()
@@ -251,6 +259,8 @@ class MavlinkLink:
                 self._last_heartbeat_rx_s = self.silence_clock.now()
                 if conn.mav.srcSystem != self.decoder.target_system:
                     conn.mav.srcSystem = self.decoder.target_system
+                if not self._streams_requested:
+                    self.request_streams()
         return n
 
     def keepalive(self) -> None:
@@ -329,6 +339,13 @@ class MavlinkLink:
             self.decoder.count("send_error", str(exc))
             return False
         return True
+
+    def request_streams(self) -> None:
+        """Ask for the telemetry the loop needs at useful rates (SET_MESSAGE_INTERVAL), so a
+        serial link with low SRx_ rates still carries it."""
+        self._streams_requested = True
+        for msg_id, hz in STREAM_RATES_HZ.items():
+            self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz)
 
     def _mav(self) -> Any:
         conn = self._conn

@@ -58,7 +58,7 @@ def test_roll_override_speed_and_reachable_altitude(params):
     (att,) = port.of("attitude")
     assert att[1] == 198  # roll only: TECS keeps pitch and throttle
     roll, pitch, yaw = quaternion_to_euler(att[2])
-    assert roll == pytest.approx(math.atan(20.0 * w / 9.80665), abs=1e-6)
+    assert roll == pytest.approx(-math.atan(20.0 * w / 9.80665), abs=1e-6)  # CCW: left wing down
     assert pitch == pytest.approx(0.0) and yaw == pytest.approx(0.0)  # q's yaw goes to rudder
     (alt,) = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)
     assert alt[2] == mav.MAV_FRAME_GLOBAL and alt[5] == 0.0  # AMSL, no rate (issue 33846)
@@ -87,14 +87,14 @@ def test_envelope_clamps_everything_sent(params):
     ad.command(GuidanceCommand(99.0, 5.0, 0.0, 40.0), state(), 10.0)
     assert port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_SPEED)[0][4] == env.airspeed_max_m_s
     roll = quaternion_to_euler(port.of("attitude")[0][2])[0]
-    assert roll == pytest.approx(math.radians(env.bank_max_deg))
+    assert roll == pytest.approx(-math.radians(env.bank_max_deg))
     alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
     assert alt - 80.0 == pytest.approx(env.climb_max_m_s * params.companion.tick_s)
     port.calls.clear()
     ad.command(GuidanceCommand(1.0, -5.0, 0.0, -40.0), state(), 11.0)
     assert port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_SPEED)[0][4] == env.airspeed_min_m_s
     assert quaternion_to_euler(port.of("attitude")[0][2])[0] == pytest.approx(
-        -math.radians(env.bank_max_deg))
+        math.radians(env.bank_max_deg))
     alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
     assert alt - 80.0 == pytest.approx(-env.sink_max_m_s * params.companion.tick_s)
     assert ad.envelope.clamp_counts["airspeed"] == 2
@@ -121,7 +121,7 @@ def test_turn_rate_loop_closes_on_measured_course_rate(params):
         ad.command(GuidanceCommand(20.0, w, 0.0, 0.0), state(turn_rate_rad_s=0.75 * w),
                    10.0 + 0.5 * k)
     rolls = [quaternion_to_euler(c[2])[0] for c in port.of("attitude")]
-    assert rolls[-1] > rolls[0] + math.radians(3)  # banks harder to reach the rate
+    assert rolls[-1] < rolls[0] - math.radians(3)  # banks harder (left) to reach the rate
 
 
 def test_heading_option_and_pitch_option(params):
@@ -184,7 +184,7 @@ def test_over_real_udp_the_autopilot_sees_the_right_messages(params):
         att = peer.of_type("SET_ATTITUDE_TARGET")
         assert att and att[0].type_mask == 198 and att[0].target_system == 1
         roll = quaternion_to_euler(tuple(att[0].q))[0]
-        assert roll == pytest.approx(math.atan(20.0 * 0.25 / 9.80665), abs=1e-5)
+        assert roll == pytest.approx(-math.atan(20.0 * 0.25 / 9.80665), abs=1e-5)
         cmds = {c.command: c for c in peer.of_type("COMMAND_INT")}
         assert cmds[mav.MAV_CMD_GUIDED_CHANGE_SPEED].param2 == pytest.approx(21.0)
         assert cmds[mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE].frame == mav.MAV_FRAME_GLOBAL

@@ -34,7 +34,7 @@ def test_streams_attitude_and_thrust_at_the_set_rate(params):
     assert 5 <= len(att) <= 6  # 10 Hz between 2 Hz solves
     assert all(a[1] == 0x07 for a in att)
     roll = quaternion_to_euler(att[0][2])[0]
-    assert roll == pytest.approx(math.atan(20.0 * 0.2 / 9.80665), abs=1e-6)
+    assert roll == pytest.approx(-math.atan(20.0 * 0.2 / 9.80665), abs=1e-6)
     assert all(0.0 <= a[3] <= 1.0 for a in att)
 
 

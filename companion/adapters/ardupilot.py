@@ -5,7 +5,8 @@
   ``refresh_s``, and on every engagement (targets reset on every mode change).
 - turn rate, ``turn="roll"`` (default): ``SET_ATTITUDE_TARGET`` with type_mask 198 (roll
   only; TECS keeps pitch and throttle, i.e. speed and height), q = (roll, 0, 0) (q's yaw goes
-  to the rudder, so it is 0), bank = atan(v w_eff / g) where w_eff closes the loop on the
+  to the rudder, so it is 0), roll = -atan(v w_eff / g) (the paper's course rate is CCW
+  positive, a MAVLink roll right-wing-down positive) where w_eff closes the loop on the
   measured course rate. Re-sent by ``stream`` so the 3 s GUIDED_TIMEOUT never lapses while
   engaged. ``turn="heading"``: ``MAV_CMD_GUIDED_CHANGE_HEADING`` (param1 0 = course over
   ground) to the course ``lookahead_s`` ahead with lateral acceleration limit v |w_eff|,
@@ -33,9 +34,17 @@ from companion.adapters.base import (
     Sent,
     TurnRateLoop,
     euler_to_quaternion,
+    plan_climb_rate,
 )
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
-from companion.frames import G_M_S2, GeoOrigin, course_to_heading_deg, wrap_pi_scalar
+from companion.frames import (
+    G_M_S2,
+    GeoOrigin,
+    course_rate_to_roll,
+    course_to_heading_deg,
+    roll_to_course_rate,
+    wrap_pi_scalar,
+)
 from companion.params import Params
 
 mav = mavutil.mavlink
@@ -117,8 +126,8 @@ class ArduPlaneAdapter:
         v = max(state.airspeed_m_s, self.params.envelope.airspeed_min_m_s)
         w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
         clamped: list[str] = []
-        roll = self.envelope.bank(math.atan(v * w_eff / G_M_S2), clamped)
-        climb = self.envelope.climb(cmd.climb_rate_m_s, clamped)
+        roll = self.envelope.bank(course_rate_to_roll(w_eff, v), clamped)
+        climb = self.envelope.climb(plan_climb_rate(cmd, plan_xyz_t), clamped)
         pitch: float | None = None
         if self.climb == "pitch":
             pitch = self.envelope.pitch(math.asin(max(-1.0, min(1.0, climb / v)))
@@ -127,14 +136,15 @@ class ArduPlaneAdapter:
             self._override = (roll, pitch if pitch is not None else 0.0)
             out.append(self._send_override(now_s, clamped))
         else:
-            w_lim = G_M_S2 * math.tan(roll) / v  # the turn rate the clamped bank allows
+            w_lim = roll_to_course_rate(roll, v)  # the turn rate the clamped bank allows
             chi_t = wrap_pi_scalar(state.chi_rad + w_lim * self.lookahead_s)
             accel = self.envelope.lateral_accel(max(abs(v * w_lim), 0.5), clamped)
             hdg = course_to_heading_deg(chi_t)
             self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_HEADING, mav.MAV_FRAME_GLOBAL,
                                   0.0, hdg, accel)
             out.append(Sent("change_heading", {"heading_deg": hdg, "lateral_accel_m_s2": accel,
-                                               "bank_rad": math.atan(accel / G_M_S2)},
+                                               "bank_rad": math.copysign(
+                                                   math.atan(accel / G_M_S2), -w_lim)},
                             tuple(clamped)))
             if pitch is not None:
                 self._override = (0.0, pitch)

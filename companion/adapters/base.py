@@ -173,3 +173,16 @@ class TurnRateLoop:
             self._integ = min(max(self._integ, -lim), lim)
         self._last_s = now_s
         return w_cmd + self.ki * self._integ
+
+
+def plan_climb_rate(cmd: GuidanceCommand,
+                    plan_xyz_t: tuple[tuple[float, float, float, float], ...]) -> float:
+    """The vertical speed to ask of the autopilot: the plan's mean over its horizon when a
+    plan is given (its first step barely differs from the current path angle, because of
+    the model's path-angle lag, so a one-step climb rate would never leave level flight),
+    else the command's own climb rate."""
+    if len(plan_xyz_t) >= 2:
+        (t0, _, _, z0), (t1, _, _, z1) = plan_xyz_t[0], plan_xyz_t[-1]
+        if t1 - t0 > 1e-6 and math.isfinite(z1 - z0):
+            return (z1 - z0) / (t1 - t0)
+    return cmd.climb_rate_m_s

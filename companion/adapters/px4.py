@@ -6,7 +6,7 @@ take an airspeed through offboard setpoints, so this adapter streams at ``stream
 
 - ``method="attitude"`` (default): ``SET_ATTITUDE_TARGET`` type_mask 0x07 (attitude +
   thrust; PX4 SITL tracks it within ~0.2 deg and thrust is throttle directly). Roll =
-  atan(v w_eff / g) with the course-rate loop; pitch = asin(climb / v) + trim + a height
+  -atan(v w_eff / g) (CCW course rate -> left wing down) with the course-rate loop; pitch = asin(climb / v) + trim + a height
   loop on z_ref(t) = z at the command + climb (t - t_cmd); thrust = trim + a PI speed loop
   + a climb feed-forward. PX4 does nothing against a stall here, so the adapter does: below
   the envelope's minimum airspeed it pitches no higher than level and opens the throttle.
@@ -34,9 +34,10 @@ from companion.adapters.base import (
     Sent,
     TurnRateLoop,
     euler_to_quaternion,
+    plan_climb_rate,
 )
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
-from companion.frames import G_M_S2, GeoOrigin, course_to_heading_deg, enu_to_ned
+from companion.frames import GeoOrigin, course_rate_to_roll, course_to_heading_deg, enu_to_ned
 from companion.mavlink_telemetry import px4_custom_mode
 from companion.params import Params
 
@@ -159,9 +160,9 @@ class Px4Adapter:
         env = self.params.envelope
         v_cmd = self.envelope.airspeed(cmd.airspeed_m_s, clamped)
         v = max(s.airspeed_m_s, 1.0)
-        roll = self.envelope.bank(math.atan(max(v, env.airspeed_min_m_s) * self._w_eff / G_M_S2),
-                                  clamped)
-        climb = self.envelope.climb(cmd.climb_rate_m_s, clamped)
+        roll = self.envelope.bank(
+            course_rate_to_roll(self._w_eff, max(v, env.airspeed_min_m_s)), clamped)
+        climb = self.envelope.climb(plan_climb_rate(cmd, self._plan), clamped)
         age = min(now_s - self._t_cmd, 1.0)
         z_ref = self._z_cmd + climb * age
         gamma = math.asin(max(-1.0, min(1.0, climb / max(v, env.airspeed_min_m_s))))
