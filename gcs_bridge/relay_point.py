@@ -126,10 +126,10 @@ def exact_orbits(umap: Any, xy: FloatArray, params: Params) -> tuple[FloatArray,
     """The ground-truth desired orbits (``gcs_bridge.orbit.desired_orbits``) as arrays."""
     from gcs_bridge.orbit import desired_orbits
 
-    res = desired_orbits(umap, xy, params)
-    cols = [[float(getattr(o, a)) for o in res] for a in ("centre_x_m", "centre_y_m", "height_m", "radius_m")]
-    ok = np.array([bool(o.ok) for o in res], dtype=bool)
-    cx, cy, h, r = (np.nan_to_num(np.array(c, dtype=float)) for c in cols)
+    res = desired_orbits(umap, xy, params, workers=1)
+    ok = np.asarray(res.ok, dtype=bool)
+    cx, cy, h, r = (np.nan_to_num(np.asarray(a, dtype=float)) for a in
+                    (res.centre_xy_m[:, 0], res.centre_xy_m[:, 1], res.height_m, res.radius_m))
     return cx, cy, h, r, ok
 
 
@@ -142,9 +142,25 @@ def follower_orbits(umap: Any, route: Route, params: Params, step_s: float,
 
 
 def _visible() -> VisibleFn:
+    """``exact_visible`` run on the calling thread only.
+
+    The kernel is numba-parallel; for the many small batches of this search the thread-pool
+    hand-off costs far more than it saves (about 20-30 ms per call against 0.5 ms on this
+    2-core box under load), so each call runs single-threaded (numba's setting is per thread).
+    """
+    import numba
+
     from gcs_bridge.feasible import exact_visible
 
-    return exact_visible
+    def vis(umap: Any, src: FloatArray, pts: FloatArray, r: float) -> BoolArray:
+        prev = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            return exact_visible(umap, src, pts, r)
+        finally:
+            numba.set_num_threads(prev)
+
+    return vis
 
 
 # --- search --------------------------------------------------------------------------------
@@ -154,7 +170,7 @@ class RelaySearch:
     height_step_m: float = 15.0
     circle_points: int = 8
     coarse_every: int = 4  # stage 1 uses every n-th route sample
-    top_k: int = 8
+    top_k: int = 24
     radius_m: float | None = None  # loiter radius (default: params.orbit.r_d_m)
     heights_m: tuple[float, ...] = field(default=())  # explicit heights (default: a range)
 

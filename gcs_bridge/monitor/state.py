@@ -255,9 +255,11 @@ def _jsonable(o: Any) -> Any:
 
 def exact_link(umap: Any, r_com_max_m: float) -> LinkFn:
     """The ground-truth link test: LOS through the map's buildings and range (feasible)."""
-    from gcs_bridge.feasible import exact_visible
+    from gcs_bridge.relay_point import _visible
+
+    vis = _visible()  # single-threaded: one point per call
 
     def link(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
-        return bool(exact_visible(umap, np.asarray(a, float), np.asarray([b], float), r_com_max_m)[0])
+        return bool(vis(umap, np.asarray(a, float), np.asarray([b], float), r_com_max_m)[0])
 
     return link
