@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import shapely
@@ -43,13 +44,27 @@ def index_args(umap: UrbanMap) -> tuple:  # type: ignore[type-arg]
             ix.cell_start, ix.cell_edges)
 
 
+def run_threaded(kernel: Any, args: tuple[Any, ...], workers: int) -> Any:
+    """Call a ``parallel=True`` kernel on ``workers`` numba threads."""
+    import numba
+
+    prev = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(workers), int(getattr(numba.config, "NUMBA_NUM_THREADS", 1)))))
+    try:
+        return kernel(*args)
+    finally:
+        numba.set_num_threads(prev)
+
+
 def exact_visible(
-    umap: UrbanMap, convoy_xyz: FloatArray, points_xyz: FloatArray, r_com_max_m: float
+    umap: UrbanMap, convoy_xyz: FloatArray, points_xyz: FloatArray, r_com_max_m: float,
+    workers: int = 1,
 ) -> BoolArray:
     """Exact test: True where |p - c| <= r_com_max_m, p is not under a roof or the ground,
     and the open segment from ``convoy_xyz`` (the antenna) to ``p`` crosses no building.
 
-    A convoy antenna inside a building (below its roof) sees nothing."""
+    A convoy antenna inside a building (below its roof) sees nothing. ``workers`` > 1 uses
+    that many threads for large batches."""
     c = np.asarray(convoy_xyz, dtype=float).reshape(3)
     pts = np.ascontiguousarray(np.asarray(points_xyz, dtype=float).reshape(-1, 3))
     if not np.all(np.isfinite(c)):
@@ -60,8 +75,12 @@ def exact_visible(
     good = np.all(np.isfinite(pts), axis=1)
     roof = np.zeros(len(pts))
     roof[good] = umap.roof_above(pts[good, :2])
-    res = K.visible_batch(c[0], c[1], c[2], np.where(good[:, None], pts, 0.0), roof,
-                          float(r_com_max_m), *index_args(umap))
+    args = (c[0], c[1], c[2], np.where(good[:, None], pts, 0.0), roof, float(r_com_max_m),
+            *index_args(umap))
+    if workers > 1 and len(pts) > 2000:
+        res = run_threaded(K.visible_batch_par, args, workers)
+    else:
+        res = K.visible_batch(*args)
     out[good] = res[good]
     return out
 
@@ -97,11 +116,13 @@ class FeasibleArea:
     @classmethod
     def build(
         cls, umap: UrbanMap, convoy_xy: FloatArray | tuple[float, float], params: Params,
-        mode: str = "sector",
+        mode: str = "ray",
     ) -> FeasibleArea:
         """Sections about ``convoy_xy`` (street level; the antenna is
-        ``params.feasible.convoy_antenna_height_m`` above it). ``mode``: ``"sector"``
-        (conservative, the default) or ``"ray"`` (the paper's sampled azimuths)."""
+        ``params.feasible.convoy_antenna_height_m`` above it). ``mode``: ``"ray"`` (the
+        paper's sampled azimuths, the default) or ``"sector"`` (conservative: every
+        building anywhere in a section's sector counts, so above the antenna the area is a
+        subset of the true one; :func:`gcs_bridge.orbit.desired_orbit` uses this)."""
         if mode not in MODES:
             raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
         xy = np.asarray(convoy_xy, dtype=float).reshape(2)
@@ -195,13 +216,10 @@ def _pareto(ks: NDArray[np.int64], aa: FloatArray, hh: FloatArray, n: int) -> tu
         return np.full((n, 1), np.inf), np.full((n, 1), np.inf)
     order = np.lexsort((-hh, aa, ks))
     ks, aa, hh = ks[order], aa[order], hh[order]
-    keep = np.zeros(len(ks), dtype=bool)
-    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    ends = np.r_[starts[1:], len(ks)]
-    for s, e in zip(starts, ends):
-        h = hh[s:e]
-        prev = np.maximum.accumulate(np.r_[-np.inf, h[:-1]])
-        keep[s:e] = h > prev
+    # running max of height within each section: sections are sorted, so offset the key
+    key = ks * 1e6 + hh
+    run = np.maximum.accumulate(key)
+    keep = key > np.r_[-np.inf, run[:-1]]
     ks, aa, hh = ks[keep], aa[keep], hh[keep]
     counts = np.bincount(ks, minlength=n)
     kmax = max(1, int(counts.max()))

@@ -276,11 +276,8 @@ def _inscribed(cx, cy, sx, sy, rho, n, cosv, sinv, need):
 
 
 @njit(cache=True)
-def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode):
-    """Lowest height from ``h0`` in steps of ``dh`` where a circle of radius ``r_d`` about the
-    centre fits in the section polygon (slopes ``m``, all buildings below ``h0``).
-
-    Returns (ok, centre_x, centre_y, height, clearance)."""
+def section_tables(n):
+    """cos/sin of the sector edges (2n: k -/+ 1/2) and of the section azimuths (n)."""
     d = _TWO_PI / n
     cosv = np.empty(2 * n)
     sinv = np.empty(2 * n)
@@ -293,9 +290,58 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode):
         sinv[2 * k + 1] = math.sin((k + 0.5) * d)
         ux[k] = math.cos(k * d)
         uy[k] = math.sin(k * d)
+    return cosv, sinv, ux, uy
+
+
+@njit(cache=True)
+def _fits(px, py, cx, cy, rho, n, cosv, sinv, r_d):
+    """Whether the circle of radius r_d about (px, py) lies inside the stepped polygon."""
+    d = _TWO_PI / n
+    ang = math.atan2(py - cy, px - cx)
+    k = int(math.floor(ang / d + 0.5)) % n
+    rr = math.hypot(px - cx, py - cy)
+    chord = rho[k] * math.cos(d / 2.0) / max(math.cos(_wrap(ang - k * d)), 1e-12)
+    if rr > chord:
+        return False
+    r2 = r_d * r_d
+    for k in range(n):
+        c1, s1 = cosv[2 * k + 1], sinv[2 * k + 1]
+        r0 = rho[k]
+        r1 = rho[(k + 1) % n]
+        ax, ay = cx + r0 * cosv[2 * k] - px, cy + r0 * sinv[2 * k] - py
+        bx, by = cx + r0 * c1 - px, cy + r0 * s1 - py
+        # chord a-b
+        dx, dy = bx - ax, by - ay
+        ll = dx * dx + dy * dy
+        t = 0.0
+        if ll > 0.0:
+            t = min(1.0, max(0.0, -(ax * dx + ay * dy) / ll))
+        qx, qy = ax + t * dx, ay + t * dy
+        if qx * qx + qy * qy < r2:
+            return False
+        # radial step b-q at the sector edge
+        ex, ey = (r1 - r0) * c1, (r1 - r0) * s1
+        ll = ex * ex + ey * ey
+        t = 0.0
+        if ll > 0.0:
+            t = min(1.0, max(0.0, -(bx * ex + by * ey) / ll))
+        qx, qy = bx + t * ex, by + t * ey
+        if qx * qx + qy * qy < r2:
+            return False
+    return True
+
+
+@njit(cache=True)
+def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv, ux, uy):
+    """Lowest height from ``h0`` in steps of ``dh`` where a circle of radius ``r_d`` about the
+    centre fits in the section polygon (slopes ``m``, all buildings below ``h0``).
+
+    Returns (ok, centre_x, centre_y, height)."""
+    d = _TWO_PI / n
     rho = np.empty(n)
     chord = math.cos(d / 2.0)
     area_need = math.pi * r_d * r_d
+    r2 = r_d * r_d
     nsteps = int(math.floor((h_max - h0) / dh + 1e-9)) + 1
     for i in range(nsteps):
         h = h0 + i * dh
@@ -325,11 +371,10 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode):
                 if qc > clr:
                     px, py, clr = qx, qy, qc
             if clr >= r_d:
-                return True, px, py, h, clr
+                return True, px, py, h
             continue
-        # quick reject on the section vertices (the paper's test), then the full one
+        # quick reject on the chord midpoints (the paper's boundary-point test), then all
         bad = False
-        r2 = r_d * r_d
         for k in range(n):
             vx = cx + rho[k] * chord * ux[k] - px
             vy = cy + rho[k] * chord * uy[k] - py
@@ -338,16 +383,15 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode):
                 break
         if bad:
             continue
-        clr = _clearance(px, py, cx, cy, rho, n, cosv, sinv)
-        if clr >= r_d:
-            return True, px, py, h, clr
-    return False, np.nan, np.nan, np.nan, np.nan
+        if _fits(px, py, cx, cy, rho, n, cosv, sinv, r_d):
+            return True, px, py, h
+    return False, np.nan, np.nan, np.nan
 
 
-@njit(cache=True, parallel=True)
-def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+def _orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
                  x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
     npos = xy.shape[0]
+    cosv, sinv, ux, uy = section_tables(n)
     out = np.full((npos, 5), np.nan)
     code = np.zeros(npos, dtype=np.int64)
     for i in prange(npos):
@@ -362,7 +406,7 @@ def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_m
             continue
         tau = (h0 - za) / math.sqrt(r * r - (h0 - za) ** 2)
         m = horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
-        ok, px, py, h, _ = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode)
+        ok, px, py, h = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv, ux, uy)
         if ok:
             out[i, 0] = px
             out[i, 1] = py
@@ -410,8 +454,7 @@ def _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, c
     return False
 
 
-@njit(cache=True, parallel=True)
-def visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+def _visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
     """Exact LOS + range from (cx, cy, cz) to each point; ``roof`` = height of the tallest
     footprint containing each point (0 if none)."""
     npts = pts.shape[0]
@@ -423,3 +466,11 @@ def visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx
             continue
         out[i] = not _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
     return out
+
+
+# serial and threaded builds of the batch kernels (a thread pool costs ~20 ms a call on a
+# loaded machine, so small batches run serially)
+orbits_batch = njit(cache=True)(_orbits_batch)
+orbits_batch_par = njit(cache=True, parallel=True)(_orbits_batch)
+visible_batch = njit(cache=True)(_visible_batch)
+visible_batch_par = njit(cache=True, parallel=True)(_visible_batch)

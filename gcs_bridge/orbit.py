@@ -25,7 +25,7 @@ from companion.datatypes import Orbit, OrbitLookup
 from companion.params import Params
 
 from . import feasible_kernels as K
-from .feasible import MODES, index_args, n_sections
+from .feasible import MODES, index_args, n_sections, run_threaded
 from .urban import UrbanMap
 
 FloatArray = NDArray[np.float64]
@@ -126,20 +126,17 @@ def desired_orbits(
     skip = code != 0
     fp, op = params.feasible, params.orbit
     centre = K.CENTRE_INSCRIBED if op.centre == "inscribed" else K.CENTRE_MEAN
-    import numba
-
-    prev = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(workers), int(getattr(numba.config, "NUMBA_NUM_THREADS", 1)))))
     kernel: Any = K.orbits_batch
-    try:
-        out, kcode = kernel(
-            np.where(finite[:, None], pts, 0.0), skip, fp.convoy_antenna_height_m,
-            fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode], op.h_min_m,
-            op.h_max_m, fp.height_step_m, op.eps2_m, op.r_d_m, centre,
-            *index_args(umap), umap.index.cell_hmax,
-        )
-    finally:
-        numba.set_num_threads(prev)
+    args = (
+        np.where(finite[:, None], pts, 0.0), skip, fp.convoy_antenna_height_m,
+        fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode], op.h_min_m,
+        op.h_max_m, fp.height_step_m, op.eps2_m, op.r_d_m, centre,
+        *index_args(umap), umap.index.cell_hmax,
+    )
+    if workers > 1 and n_pos > 64:
+        out, kcode = run_threaded(K.orbits_batch_par, args, workers)
+    else:
+        out, kcode = kernel(*args)
     code = np.where(skip, code, kcode)
     ok = code == K.OK
     return DesiredOrbits(pts, out[:, :2], out[:, 2], out[:, 3], ok, code, out[:, 4], params)
