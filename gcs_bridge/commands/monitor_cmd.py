@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         link, note = None, f"LOS model unavailable ({exc})"
     state = MonitorState(MonotonicClock(), stale_s=args.stale, gcs_xyz=gcs,
                          convoy_antenna_m=params.feasible.convoy_antenna_height_m, link=link,
-                         link_note=note)
+                         link_note=note, r_com_max_m=params.feasible.r_com_max_m)
     try:
         session_cm = open_session(options_from_args(args))
     except ZenohConfigError as exc:

@@ -49,6 +49,7 @@ class MonitorState:
         convoy_antenna_m: float = 2.0,
         link: LinkFn | None = None,
         link_note: str = "",
+        r_com_max_m: float | None = None,
     ) -> None:
         self.clock = clock
         self.stale_s = stale_s
@@ -56,6 +57,7 @@ class MonitorState:
         self.convoy_antenna_m = convoy_antenna_m
         self.link = link
         self.link_note = link_note
+        self.r_com_max_m = r_com_max_m
         self.track: m.ConvoyTrackMsg | None = None
         self.track_rx_s = -math.inf
         self.uavs: dict[str, UavView] = {}
@@ -236,7 +238,8 @@ class MonitorState:
             return {
                 "now_s": now, "stale_s": self.stale_s, "track": track, "uavs": uavs,
                 "gcs": {"alive": self.gcs_alive,
-                        "position": list(self.gcs_xyz) if self.gcs_xyz else None},
+                        "position": list(self.gcs_xyz) if self.gcs_xyz else None,
+                        "r_com_max_m": self.r_com_max_m},
                 "relay_point": None if self.relay_point is None else
                 {**self.relay_point, "age_s": rage, "stale": rage is None or rage > 10 * self.stale_s},
                 "chain": chain,

@@ -135,6 +135,14 @@
     }
     ctx.setLineDash([]); ctx.globalAlpha = 1;
   }
+  function drawScale() {
+    const steps = [10, 20, 50, 100, 200, 500, 1000];
+    const len = steps.find((s) => s * view.scale >= 80) || 1000;
+    const x = 12, y = canvas.height - 26, w = len * view.scale;
+    ctx.strokeStyle = "#dde3ea"; ctx.lineWidth = 2; ctx.setLineDash([]);
+    ctx.beginPath(); ctx.moveTo(x, y - 5); ctx.lineTo(x, y); ctx.lineTo(x + w, y); ctx.lineTo(x + w, y - 5); ctx.stroke();
+    ctx.fillStyle = "#dde3ea"; ctx.font = "11px system-ui"; ctx.fillText(len + " m", x + w / 2 - 12, y - 6);
+  }
   function draw() {
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     ctx.clearRect(0, 0, canvas.width, canvas.height);
@@ -165,10 +173,16 @@
     }
     if (state.gcs.position) {
       const [gx, gy] = state.gcs.position;
+      if (state.gcs.r_com_max_m) {
+        ctx.strokeStyle = "#ffffff"; ctx.globalAlpha = 0.25; ctx.lineWidth = 1; ctx.setLineDash([10, 6]);
+        ctx.beginPath(); ctx.arc(X(gx), Y(gy), state.gcs.r_com_max_m * view.scale, 0, 2 * Math.PI); ctx.stroke();
+        ctx.setLineDash([]); ctx.globalAlpha = 1;
+      }
       marker(gx, gy, 7, state.gcs.alive ? "#ffffff" : "#999", "square");
       ctx.fillStyle = "#fff"; ctx.font = "bold 12px system-ui"; ctx.fillText("GCS", X(gx) + 10, Y(gy) + 4);
     }
     for (const u of state.uavs) drawUav(u);
+    drawScale();
     dbg.frames++;
   }
 
