@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck unit bench venv board-venv system-deps clean
+.PHONY: demo test lint typecheck unit bench venv board-venv board-check system-deps clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,14 @@ test: $(STAMP) system-deps lint
 
 bench: $(STAMP)
 	$(PY) -m sim.bench
+
+# The board install for real: a fresh venv with the base package only (needs PyPI or pip's
+# cache; 30-70 s), then that the aarch64 wheels of the pinned board deps exist on PyPI.
+board-check: $(STAMP)
+	CONVOY_BOARD_CHECK=1 $(PY) -m pytest -q -p no:cacheprovider tests/test_board_install_venv.py tests/test_board_install_isolation.py
+	@d=$$(mktemp -d) && $(PY) -m pip download -q --only-binary=:all: --python-version 3.11 --implementation cp \
+	  --platform manylinux_2_28_aarch64 --platform manylinux2014_aarch64 -c constraints.txt -d $$d \
+	  numpy scipy casadi pymavlink eclipse-zenoh && ls $$d && rm -rf $$d && echo ">> aarch64 wheels: all found"
 
 demo: $(STAMP)
 	$(VENV)/bin/relay-sim demo

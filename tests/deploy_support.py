@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -39,3 +40,79 @@ def make_table(path: Path, params: Params, *, map_hash: str = MAP_HASH, n: int =
                        valid=valid, map_hash=map_hash,
                        params_hash=params_hash or table_params_hash(params),
                        height_inflate_std=params.tables.height_inflate_std)
+
+
+class StandInAutopilot:
+    """A minimal MAVLink autopilot on 127.0.0.1 (real pymavlink, real UDP) for the preflight
+    tests until/unless the SITL emulator is used: HEARTBEAT at 4 Hz, PARAM_VALUE for
+    PARAM_REQUEST_READ, AUTOPILOT_VERSION for MAV_CMD_REQUEST_MESSAGE. Listens (udpin) and
+    answers whoever sent last, like the emulator."""
+
+    ARDUPILOT_PARAMS: ClassVar[dict[str, float]] = {"GUIDED_TIMEOUT": 3.0, "AIRSPEED_MIN": 10.0, "AIRSPEED_MAX": 30.0,
+                        "ROLL_LIMIT_DEG": 55.0}
+    PX4_PARAMS: ClassVar[dict[str, float]] = {"COM_OF_LOSS_T": 1.0}
+
+    def __init__(self, kind: str = "ardupilot", params: dict[str, float] | None = None,
+                 version: tuple[int, int, int] = (4, 6, 0), vehicle_type: int | None = None,
+                 answer_version: bool = True) -> None:
+        import threading
+
+        from pymavlink import mavutil
+
+        self.m = mavutil.mavlink
+        self.kind = kind
+        self.port = free_udp_port()
+        default = self.ARDUPILOT_PARAMS if kind == "ardupilot" else self.PX4_PARAMS
+        self.params = dict(default if params is None else params)
+        self.version = version
+        self.vehicle_type = self.m.MAV_TYPE_FIXED_WING if vehicle_type is None else vehicle_type
+        self.answer_version = answer_version
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=1,
+                                               source_component=1, dialect="ardupilotmega")
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self.requests: list[str] = []
+
+    @property
+    def url(self) -> str:
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def __enter__(self) -> StandInAutopilot:
+        self._th.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._th.join(5.0)
+        self.conn.close()
+
+    def _run(self) -> None:
+        import time
+
+        m = self.m
+        ap = m.MAV_AUTOPILOT_ARDUPILOTMEGA if self.kind == "ardupilot" else m.MAV_AUTOPILOT_PX4
+        last_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            peer = bool(getattr(self.conn, "clients", None))
+            if peer and now - last_hb > 0.25:
+                last_hb = now
+                self.conn.mav.heartbeat_send(self.vehicle_type, ap, 0, 0, m.MAV_STATE_STANDBY)
+            msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            if msg is None:
+                continue
+            t = msg.get_type()
+            if t == "PARAM_REQUEST_READ":
+                name = msg.param_id
+                self.requests.append(name)
+                if name in self.params:
+                    self.conn.mav.param_value_send(name.encode(), float(self.params[name]),
+                                                   m.MAV_PARAM_TYPE_REAL32, len(self.params), 0)
+            elif t == "COMMAND_LONG" and msg.command == m.MAV_CMD_REQUEST_MESSAGE:
+                self.requests.append(f"REQUEST_MESSAGE {int(msg.param1)}")
+                if int(msg.param1) == m.MAVLINK_MSG_ID_AUTOPILOT_VERSION and self.answer_version:
+                    a, b, c = self.version
+                    sw = (a << 24) | (b << 16) | (c << 8) | 255
+                    self.conn.mav.autopilot_version_send(0, sw, 0, 0, 0, b"\0" * 8, b"\0" * 8,
+                                                         b"\0" * 8, 0, 0, 0)
+                self.conn.mav.command_ack_send(msg.command, m.MAV_RESULT_ACCEPTED)

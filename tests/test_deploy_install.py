@@ -49,6 +49,10 @@ def test_install_into_prefix_writes_unit_and_config_skeleton(tmp_path, capsys):
     assert svc["EnvironmentFile"] == "/etc/convoy-relay/companion.env"  # final path, not prefix
     assert svc["ExecStart"].startswith(f"{BIN} run ")
     assert str(tmp_path) not in unit_path.read_text()
+    # The only thing it writes to the card: the compiled-solver cache the NMPC uses.
+    assert svc["CacheDirectory"] == "convoy-relay"
+    assert "CONVOY_RELAY_CACHE=/var/cache/convoy-relay" in unit_path.read_text()
+    assert svc["ProtectSystem"] == "strict" and svc["DynamicUser"] == "yes"
     # The watchdog must allow a few 2 Hz ticks (a single slow solve is not a hang).
     watchdog_s = float(svc["WatchdogSec"].rstrip("s"))
     assert watchdog_s >= 4 * load_default_params().companion.tick_s

@@ -1,0 +1,96 @@
+"""``relay-companion preflight --params P --table T --mavlink CONN [--zenoh-config CFG]
+[--connect E]``: is this board fit to fly? One plain verdict per check, in order; exit 0 only
+if every check passes (1 if any fails, 2 for a usage error).
+
+Defaults come from the service's environment file, so on the board (service stopped: the
+serial port can only be opened once)::
+
+    set -a; . /etc/convoy-relay/companion.env; set +a; relay-companion preflight
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from companion.preflight import (
+    PASS,
+    Check,
+    check_autopilot,
+    check_params,
+    check_solver,
+    check_table,
+    check_zenoh,
+)
+from companion.zenoh_session import add_zenoh_arguments, options_from_args
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    env = os.environ.get
+    p.add_argument("--params", default=env("RELAY_PARAMS") or None, help="parameter file ($RELAY_PARAMS)")
+    p.add_argument("--table", default=env("RELAY_TABLE") or None, help="orbit table file ($RELAY_TABLE)")
+    p.add_argument("--mavlink", default=env("RELAY_MAVLINK") or None,
+                   help="autopilot link, e.g. /dev/serial0,921600 or udpout:127.0.0.1:14550 ($RELAY_MAVLINK)")
+    p.add_argument("--autopilot", default=env("RELAY_AUTOPILOT") or "ardupilot",
+                   choices=["ardupilot", "px4"], help="expected firmware ($RELAY_AUTOPILOT; default ardupilot)")
+    p.add_argument("--map-hash", default=env("RELAY_MAP_HASH") or None,
+                   help="map hash the table must be built for ($RELAY_MAP_HASH)")
+    p.add_argument("--mavlink-timeout-s", type=float, default=10.0, help="wait this long for the autopilot")
+    p.add_argument("--zenoh-timeout-s", type=float, default=5.0, help="wait this long for a Zenoh peer")
+    p.add_argument("--solver-ticks", type=int, default=20, help="sample ticks to time (default 20)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON instead")
+    add_zenoh_arguments(p)
+    p.set_defaults(zenoh_config_env=env("RELAY_ZENOH_CONFIG") or None)
+
+
+def _line(c: Check) -> str:
+    out = f"[{c.verdict}] {c.name:<10} {c.detail}"
+    for prob in c.problems:
+        out += f"\n{'':7}{'':<10} - {prob}"
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    missing = [f"--{n}" for n in ("params", "table", "mavlink") if not getattr(args, n)]
+    if missing:
+        print(f"relay-companion preflight: {', '.join(missing)} required (or set the RELAY_* "
+              "variables of /etc/convoy-relay/companion.env)", file=sys.stderr)
+        return 2
+    if args.solver_ticks < 1:
+        print("relay-companion preflight: --solver-ticks must be >= 1", file=sys.stderr)
+        return 2
+    if args.zenoh_config is None and not args.connect and args.zenoh_config_env:
+        args.zenoh_config = args.zenoh_config_env
+    results: list[Check] = []
+
+    def emit(c: Check) -> None:
+        results.append(c)
+        if not args.json:
+            print(_line(c), flush=True)
+
+    if not args.json:
+        print("relay-companion preflight")
+    c, params = check_params(args.params)
+    emit(c)
+    c, table = check_table(args.table, params, args.map_hash)
+    emit(c)
+    try:
+        emit(check_solver(params, table, ticks=args.solver_ticks))
+    finally:
+        if table is not None:
+            table.close()
+    emit(check_autopilot(args.mavlink, params, args.autopilot, args.mavlink_timeout_s))
+    emit(check_zenoh(options_from_args(args), params.mission.name if params else None,
+                     args.zenoh_timeout_s))
+    bad = [c.name for c in results if c.verdict != PASS]
+    if args.json:
+        print(json.dumps({"fit_to_fly": not bad, "checks": [
+            {"name": c.name, "verdict": c.verdict, "detail": c.detail, "problems": list(c.problems),
+             "data": c.data} for c in results]}, indent=2, default=str))
+    elif bad:
+        print(f"NOT FIT TO FLY: {len(bad)} of {len(results)} checks did not pass ({', '.join(bad)})")
+    else:
+        print(f"FIT TO FLY: all {len(results)} checks passed")
+    return 1 if bad else 0

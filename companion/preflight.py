@@ -1,0 +1,429 @@
+"""Preflight checks for the companion board (``relay-companion preflight``).
+
+Each check returns a :class:`Check` with a plain verdict (PASS / FAIL / SKIP) and the reason
+in words; the board is fit to fly only if every check passes. In order:
+
+1. params     the parameter file is valid;
+2. table      the orbit table loads (checksums, version) and matches the params and map hashes;
+3. solver     the NMPC builds and solves a sample problem (an orbit from the table) within the
+              tick budget on this CPU; the measured margin is reported;
+4. autopilot  the autopilot answers with the expected kind, fixed-wing, a supported firmware and
+              the parameters the adapter relies on, in sane ranges (PARAM_REQUEST_READ);
+5. zenoh      the Zenoh router/peers are reachable.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.datatypes import OrbitLookup, VehicleState
+from companion.params import Params, ParamsError, load_params
+
+PASS, FAIL, SKIP = "PASS", "FAIL", "SKIP"
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    name: str
+    verdict: str
+    detail: str
+    problems: tuple[str, ...] = ()
+    data: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict == PASS
+
+
+def _fail(name: str, detail: str, *problems: str, **data: Any) -> Check:
+    return Check(name, FAIL, detail, tuple(problems), dict(data))
+
+
+# --- 1. params -------------------------------------------------------------------------------
+def check_params(path: str | Path) -> tuple[Check, Params | None]:
+    try:
+        p = load_params(path)
+    except ParamsError as exc:
+        return _fail("params", str(exc)), None
+    return Check("params", PASS, f"{path} valid (mission {p.mission.name!r}, hash "
+                 f"{p.hash()[:12]})", data={"hash": p.hash()}), p
+
+
+# --- 2. table --------------------------------------------------------------------------------
+def check_table(path: str | Path, params: Params | None, map_hash: str | None) -> tuple[Check, Any]:
+    from companion.orbit_table import OrbitTable, TableError, table_params_hash
+
+    if params is None:
+        return Check("table", SKIP, "needs valid params (the table must match their hash)"), None
+    try:
+        table = OrbitTable.load(path, map_hash or None, table_params_hash(params))
+    except TableError as exc:
+        return _fail("table", str(exc)), None
+    x0, y0, x1, y1 = table.bounds_m
+    detail = (f"{path} ok: map {table.map_hash[:12]}" + (" (as expected)" if map_hash else
+              " (map hash NOT checked: set --map-hash / RELAY_MAP_HASH)")
+              + f", params {table.params_hash[:12]}, {x1 - x0:.0f} x {y1 - y0:.0f} m")
+    if not map_hash:
+        table.close()
+        return _fail("table", detail, "no expected map hash given: cannot tell the table is for "
+                     "this mission's map"), None
+    return Check("table", PASS, detail, data={"map_hash": table.map_hash}), table
+
+
+# --- 3. solver -------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class SampleProblem:
+    """A convoy driving east at ``speed`` through a valid table cell and the UAV on its orbit."""
+
+    state: VehicleState
+    convoy_xy_m: np.ndarray  # (2,) at t = 0
+    convoy_v_m_s: np.ndarray  # (2,)
+    orbit_xyz_m: tuple[float, float, float]  # the orbit at t = 0 (for the pair UAV)
+
+
+def sample_problem(params: Params, table: Any | None) -> tuple[SampleProblem, Callable[[np.ndarray], OrbitLookup]]:
+    """A sample problem and its orbit source (the table, or a fixed orbit without one)."""
+    r = params.orbit.r_d_m
+    if table is not None:
+        x0, y0, x1, y1 = table.bounds_m
+        gx, gy = np.meshgrid(np.linspace(x0, x1, 41)[1:-1], np.linspace(y0, y1, 41)[1:-1])
+        cand = np.column_stack([gx.ravel(), gy.ravel()])
+        look = table.lookup(cand)
+        ok = np.flatnonzero(look.valid)
+        if ok.size:
+            mid = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+            k = ok[np.argmin(np.linalg.norm(cand[ok] - mid, axis=1))]
+            convoy = cand[k]
+            lookup: Callable[[np.ndarray], OrbitLookup] = table.lookup
+            c, h = look.centre_xy_m[k], float(look.height_m[k])
+        else:
+            table = None
+    if table is None:
+        convoy = np.zeros(2)
+        h = max(params.orbit.h_min_m, 60.0)
+        c = convoy.copy()
+
+        def lookup(xy: np.ndarray) -> OrbitLookup:
+            n = len(xy)
+            return OrbitLookup(np.asarray(xy, dtype=float).copy(), np.full(n, h), np.zeros(n),
+                               np.ones(n, dtype=bool))
+
+    # Start well off the orbit, 20 m low and flying away from it, so the solver has work.
+    state = VehicleState(stamp_s=0.0, x_m=float(c[0]) + 3 * r, y_m=float(c[1]), z_m=h - 20.0,
+                         chi_rad=0.0, gamma_rad=0.0, airspeed_m_s=params.uav.v0_m_s)
+    return SampleProblem(state, np.asarray(convoy, dtype=float), np.array([2.0, 0.0]),
+                         (float(c[0]), float(c[1]), h)), lookup
+
+
+def pair_plan_at(prob: SampleProblem, params: Params, t_s: float, horizon: int) -> Any:
+    """The pair UAV on the far side of the orbit, flying it counter-clockwise (its plan)."""
+    from companion.guidance import PairPlan
+
+    cx, cy, h = prob.orbit_xyz_m
+    r, v, ts = params.orbit.r_d_m, params.uav.v0_m_s, params.nmpc.ts_s
+    ang = math.pi + (v / r) * (t_s + ts * np.arange(horizon + 1))
+    xyz = np.column_stack([cx + r * np.cos(ang), cy + r * np.sin(ang), np.full(ang.size, h)])
+    return PairPlan(stamp_s=t_s, ts_s=ts, xyz_m=xyz)
+
+
+def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
+                 timer: Callable[[], float] = time.perf_counter) -> Check:
+    """Build the NMPC as the service does and run ``ticks`` closed-loop ticks on a sample."""
+    if params is None:
+        return Check("solver", SKIP, "needs valid params")
+    from companion.guidance import GuidanceInput, GuidanceStatus
+    from companion.model import vehicle_state
+    from companion.nmpc import Nmpc
+
+    t0 = timer()
+    try:
+        nmpc = Nmpc(params)
+    except Exception as exc:  # a solver that cannot be built is a clear FAIL, not a crash
+        return _fail("solver", f"the NMPC could not be built: {type(exc).__name__}: {exc}")
+    build_s = timer() - t0
+    prob, lookup = sample_problem(params, table)
+    ts, n = nmpc.ts_s, nmpc.horizon
+    state = prob.state
+    tick_s_list: list[float] = []
+    statuses: dict[str, int] = {}
+    for k in range(ticks):
+        t = k * ts
+        t_start = timer()
+        stages = t + ts * np.arange(n + 1)
+        xy = prob.convoy_xy_m + np.outer(stages, prob.convoy_v_m_s)
+        out = nmpc.step(GuidanceInput(state=state, orbits=lookup(xy), radius_m=params.orbit.r_d_m,
+                                      pair=pair_plan_at(prob, params, t, n)))
+        tick_s_list.append(timer() - t_start)
+        statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
+        state = vehicle_state(out.plan.states[1], t + ts)
+    budget = params.companion.tick_s
+    worst, med = max(tick_s_list), statistics.median(tick_s_list)
+    margin = budget - worst
+    good = statuses.get(GuidanceStatus.OK.value, 0) + statuses.get(GuidanceStatus.SUBOPTIMAL.value, 0)
+    data = {"build_s": build_s, "median_tick_s": med, "worst_tick_s": worst, "budget_s": budget,
+            "margin_s": margin, "statuses": statuses, "backend": nmpc.backend}
+    detail = (f"{nmpc.solver_name} ({nmpc.backend}) built in {build_s:.1f} s; {ticks} ticks: "
+              f"median {med * 1e3:.1f} ms, worst {worst * 1e3:.1f} ms of the {budget * 1e3:.0f} ms "
+              f"budget: margin {margin * 1e3:.0f} ms ({100 * margin / budget:.0f}%)")
+    problems = []
+    if good < ticks:
+        bad = {s: c for s, c in statuses.items() if s not in ("ok", "suboptimal")}
+        problems.append(f"the sample problem was not solved on every tick: {bad}")
+    if worst >= budget:
+        problems.append(f"worst tick {worst * 1e3:.0f} ms exceeds the {budget * 1e3:.0f} ms tick "
+                        "budget on this CPU")
+    if nmpc.backend_note:
+        detail += f" [{nmpc.backend_note}]"
+    return Check("solver", FAIL if problems else PASS, detail, tuple(problems), data)
+
+
+# --- 4. autopilot ----------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class ParamRule:
+    name: str
+    check: Callable[[float, Params], str | None]  # None: fine, else what is wrong
+    unit: str
+
+
+def _range(lo: Callable[[Params], float], hi: Callable[[Params], float], why: str) -> Callable[[float, Params], str | None]:
+    def f(v: float, p: Params) -> str | None:
+        a, b = lo(p), hi(p)
+        return None if a <= v <= b else f"must be in [{a:g}, {b:g}] ({why})"
+    return f
+
+
+ARDUPILOT_RULES = (
+    ParamRule("GUIDED_TIMEOUT", _range(
+        lambda p: 2 * p.companion.tick_s, lambda p: 5.0,
+        "longer than two ticks so one late tick is not a lapse; at most 5 s so a dead companion "
+        "is noticed"), "s"),
+    ParamRule("AIRSPEED_MIN", _range(
+        lambda p: 5.0, lambda p: p.envelope.airspeed_min_m_s,
+        "at or below envelope.airspeed_min_m_s, or CHANGE_SPEED is refused"), "m/s"),
+    ParamRule("AIRSPEED_MAX", _range(
+        lambda p: p.envelope.airspeed_max_m_s, lambda p: 80.0,
+        "at or above envelope.airspeed_max_m_s, or CHANGE_SPEED is refused"), "m/s"),
+    ParamRule("ROLL_LIMIT_DEG", _range(
+        lambda p: p.envelope.bank_max_deg, lambda p: 75.0,
+        "at or above envelope.bank_max_deg, or the autopilot clips the turns the NMPC plans"), "deg"),
+)
+PX4_RULES = (
+    ParamRule("COM_OF_LOSS_T", _range(
+        lambda p: 0.5, lambda p: 5.0,
+        "above the setpoint re-send period; at most 5 s so a dead companion is noticed"), "s"),
+)
+MIN_FIRMWARE = {"ardupilot": (4, 5, 0), "px4": (1, 14, 0)}
+KIND_NAMES = {"ardupilot": "ArduPilot", "px4": "PX4"}
+
+
+def _kind_of(autopilot: int) -> str:
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink
+    return {m.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", m.MAV_AUTOPILOT_PX4: "px4"}.get(
+        autopilot, f"autopilot type {autopilot}")
+
+
+def param_as_float(msg: Any, kind: str) -> float:
+    """PARAM_VALUE's value: ArduPilot casts integers to float, PX4 sends their bytes."""
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink
+    v = float(msg.param_value)
+    if kind == "px4" and msg.param_type in (m.MAV_PARAM_TYPE_INT32, m.MAV_PARAM_TYPE_UINT32,
+                                            m.MAV_PARAM_TYPE_INT16, m.MAV_PARAM_TYPE_INT8,
+                                            m.MAV_PARAM_TYPE_UINT8, m.MAV_PARAM_TYPE_UINT16):
+        return float(struct.unpack("<i", struct.pack("<f", v))[0])
+    return v
+
+
+class _Probe:
+    """A short-lived pymavlink connection for the checks (the service must not be running)."""
+
+    def __init__(self, conn_text: str) -> None:
+        from pymavlink import mavutil
+
+        from companion.mavlink_link import COMPANION_COMPONENT, parse_connection
+
+        spec = parse_connection(conn_text)
+        kwargs: dict[str, Any] = {"source_system": 1, "source_component": COMPANION_COMPONENT,
+                                  "dialect": "ardupilotmega", "robust_parsing": True}
+        if spec.kind == "serial":
+            kwargs["baud"] = spec.baud
+        if spec.kind == "tcp":
+            kwargs["retries"] = 0
+        self.spec = spec
+        self.m = mavutil.mavlink
+        self.conn = mavutil.mavlink_connection(spec.pymavlink_device(), **kwargs)
+        self._hb_at = -math.inf
+        self.target = (1, 1)
+
+    def heartbeat(self) -> None:
+        if time.monotonic() - self._hb_at >= 1.0:
+            self._hb_at = time.monotonic()
+            self.conn.mav.heartbeat_send(self.m.MAV_TYPE_ONBOARD_CONTROLLER,
+                                         self.m.MAV_AUTOPILOT_INVALID, 0, 0, self.m.MAV_STATE_ACTIVE)
+
+    def wait(self, pred: Callable[[Any], bool], timeout_s: float,
+             resend: Callable[[], None] | None = None, every_s: float = 1.0) -> Any:
+        deadline = time.monotonic() + timeout_s
+        last = -math.inf
+        while time.monotonic() < deadline:
+            self.heartbeat()
+            if resend is not None and time.monotonic() - last >= every_s:
+                last = time.monotonic()
+                resend()
+            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            if msg is not None and msg.get_type() != "BAD_DATA" and pred(msg):
+                return msg
+        return None
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def check_autopilot(conn_text: str, params: Params | None, expected_kind: str,
+                    timeout_s: float = 10.0) -> Check:
+    name = "autopilot"
+    if params is None:
+        return Check(name, SKIP, "needs valid params (the ranges come from the envelope)")
+    if expected_kind not in KIND_NAMES:
+        return _fail(name, f"--autopilot must be ardupilot or px4, got {expected_kind!r}")
+    from companion.mavlink_link import LinkConfigError
+
+    try:
+        probe = _Probe(conn_text)
+    except LinkConfigError as exc:
+        return _fail(name, str(exc))
+    except Exception as exc:  # port missing, permission denied, address in use
+        return _fail(name, f"cannot open {conn_text}: {type(exc).__name__}: {exc}")
+    try:
+        return _check_autopilot(probe, params, expected_kind, timeout_s)
+    finally:
+        probe.close()
+
+
+def _check_autopilot(probe: _Probe, params: Params, expected: str, timeout_s: float) -> Check:
+    m = probe.m
+    name = "autopilot"
+    hb = probe.wait(lambda x: x.get_type() == "HEARTBEAT" and x.autopilot != m.MAV_AUTOPILOT_INVALID
+                    and x.type not in (m.MAV_TYPE_GCS, m.MAV_TYPE_ONBOARD_CONTROLLER), timeout_s)
+    if hb is None:
+        return _fail(name, f"no autopilot heartbeat on {probe.spec} within {timeout_s:g} s "
+                     "(wiring, baud rate, SERIALn_PROTOCOL, or the service holding the port?)")
+    sysid, compid = hb.get_srcSystem(), hb.get_srcComponent()
+    probe.target = (sysid, compid)
+    probe.conn.mav.srcSystem = sysid
+    kind = _kind_of(hb.autopilot)
+    problems: list[str] = []
+    if kind != expected:
+        return _fail(name, f"expected {KIND_NAMES[expected]}, but system {sysid} is "
+                     f"{KIND_NAMES.get(kind, kind)} (heartbeat autopilot {hb.autopilot})",
+                     f"wrong autopilot kind: set RELAY_AUTOPILOT / --autopilot {kind}"
+                     if kind in KIND_NAMES else "unsupported autopilot")
+    if hb.type != m.MAV_TYPE_FIXED_WING:
+        problems.append(f"vehicle type {hb.type} is not MAV_TYPE_FIXED_WING ({m.MAV_TYPE_FIXED_WING})")
+    ver = probe.wait(
+        lambda x: x.get_type() == "AUTOPILOT_VERSION", min(timeout_s, 3.0),
+        resend=lambda: probe.conn.mav.command_long_send(
+            sysid, compid, m.MAV_CMD_REQUEST_MESSAGE, 0, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+            0, 0, 0, 0, 0, 0))
+    fw = "firmware unknown"
+    if ver is None:
+        problems.append("no AUTOPILOT_VERSION answer to MAV_CMD_REQUEST_MESSAGE: firmware unknown")
+    else:
+        v = int(ver.flight_sw_version)
+        triple = ((v >> 24) & 0xFF, (v >> 16) & 0xFF, (v >> 8) & 0xFF)
+        fw = "firmware " + ".".join(map(str, triple))
+        if triple < MIN_FIRMWARE[kind]:
+            problems.append(f"{fw} is older than the supported "
+                            f"{'.'.join(map(str, MIN_FIRMWARE[kind]))}")
+    values: dict[str, float] = {}
+    for rule in ARDUPILOT_RULES if kind == "ardupilot" else PX4_RULES:
+        msg = _read_param(probe, rule.name, min(timeout_s, 3.0))
+        if msg is None:
+            problems.append(f"{rule.name}: no PARAM_VALUE answer (parameter missing on this firmware?)")
+            continue
+        val = param_as_float(msg, kind)
+        values[rule.name] = val
+        why = rule.check(val, params) if math.isfinite(val) else "is not a finite number"
+        if why:
+            problems.append(f"{rule.name} = {val:g} {rule.unit} {why}")
+    units = {r.name: r.unit for r in (*ARDUPILOT_RULES, *PX4_RULES)}
+    shown = ", ".join(f"{k} {v:g} {units[k]}" for k, v in values.items())
+    detail = f"{KIND_NAMES[kind]} fixed-wing system {sysid}, {fw}; {shown or 'no parameters read'}"
+    data = {"kind": kind, "sysid": sysid, "params": values, "firmware": fw}
+    return Check(name, FAIL if problems else PASS, detail, tuple(problems), data)
+
+
+def _read_param(probe: _Probe, name: str, timeout_s: float) -> Any:
+    """PARAM_REQUEST_READ by name (re-sent each second) -> the matching PARAM_VALUE or None."""
+    sysid, compid = probe.target
+
+    def matches(x: Any) -> bool:
+        return bool(x.get_type() == "PARAM_VALUE" and x.param_id == name)
+
+    def ask() -> None:
+        probe.conn.mav.param_request_read_send(sysid, compid, name.encode(), -1)
+
+    return probe.wait(matches, timeout_s, resend=ask)
+
+
+# --- 5. zenoh --------------------------------------------------------------------------------
+def check_zenoh(opts: Any, mission: str | None, timeout_s: float = 5.0) -> Check:
+    from companion import messages
+    from companion.zenoh_session import ZenohConfigError, build_config, open_session
+
+    name = "zenoh"
+    try:
+        conf = build_config(opts)
+        endpoints = list(_json_list(conf.get_json("connect/endpoints")))
+    except ZenohConfigError as exc:
+        return _fail(name, str(exc))
+    if not endpoints:
+        return _fail(name, "no Zenoh endpoint to reach: set connect.endpoints in the Zenoh config "
+                     "(RELAY_ZENOH_CONFIG) or pass --connect tcp/HOST:PORT")
+    try:
+        session = open_session(opts)
+    except Exception as exc:  # client mode fails to open when nothing answers
+        return _fail(name, f"cannot reach {', '.join(endpoints)}: {exc}".split(" at /")[0])
+    try:
+        deadline = time.monotonic() + timeout_s
+        routers: list[str] = []
+        peers: list[str] = []
+        while time.monotonic() < deadline:
+            routers = [str(z) for z in session.info.routers_zid()]
+            peers = [str(z) for z in session.info.peers_zid()]
+            if routers or peers:
+                break
+            time.sleep(0.05)
+        if not (routers or peers):
+            return _fail(name, f"no Zenoh router or peer reachable at {', '.join(endpoints)} "
+                         f"within {timeout_s:g} s")
+        gcs = ""
+        if mission:
+            got = list(session.liveliness().get(messages.key_alive_gcs(mission), timeout=0.5))
+            gcs = "; GCS alive" if any(r.ok is not None for r in got) else \
+                "; GCS liveliness token not seen (is relay-gcs up?)"
+        return Check(name, PASS, f"{len(routers)} router(s), {len(peers)} peer(s) reachable via "
+                     f"{', '.join(endpoints)}{gcs}", data={"routers": routers, "peers": peers})
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+
+
+def _json_list(raw: Any) -> list[str]:
+    import json
+
+    v = json.loads(raw) if isinstance(raw, str) else raw
+    if isinstance(v, dict):  # per-mode form {"router": [...], "peer": [...]}
+        return [str(e) for lst in v.values() for e in (lst or [])]
+    return [str(e) for e in (v or [])]

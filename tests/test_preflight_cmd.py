@@ -1,0 +1,211 @@
+"""`relay-companion preflight` end to end: real table files, the real NMPC, a real MAVLink
+autopilot over UDP on 127.0.0.1 and a real Zenoh peer. All green on a good setup; each
+check red, with its reason, when its condition is broken."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from companion.cli import main
+from companion.zenoh_session import ZenohOptions, open_session
+from tests.conftest import ROOT
+from tests.deploy_support import MAP_HASH, StandInAutopilot, free_port, make_table
+
+DEFAULT_PARAMS = ROOT / "params" / "default.toml"
+
+
+@pytest.fixture(scope="module")
+def zenoh_peer() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohOptions(mode="peer", listen=(ep,))):
+        yield ep
+
+
+@pytest.fixture(scope="module")
+def good_table(tmp_path_factory, params) -> Path:
+    return make_table(tmp_path_factory.mktemp("tbl") / "orbit.table", params)
+
+
+def preflight(capsys, *, table: Path, mavlink: str, connect: str | None, extra: tuple[str, ...] = (),
+              params: Path = DEFAULT_PARAMS, map_hash: str | None = MAP_HASH) -> tuple[int, dict[str, str], str]:
+    argv = ["preflight", "--params", str(params), "--table", str(table), "--mavlink", mavlink,
+            "--solver-ticks", "3", "--mavlink-timeout-s", "1.5", "--zenoh-timeout-s", "1", *extra]
+    if map_hash is not None:
+        argv += ["--map-hash", map_hash]
+    if connect is not None:
+        argv += ["--connect", connect]
+    rc = main(argv)
+    out = capsys.readouterr().out
+    verdicts = {}
+    for line in out.splitlines():
+        if line.startswith("["):
+            verdict, name = line[1:5], line[7:].split()[0]
+            verdicts[name] = verdict
+    return rc, verdicts, out
+
+
+ALL_PASS = dict.fromkeys(("params", "table", "solver", "autopilot", "zenoh"), "PASS")
+
+
+def test_all_green_on_a_good_setup(capsys, good_table, zenoh_peer):
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert v == ALL_PASS, out
+    assert rc == 0 and "FIT TO FLY: all 5 checks passed" in out
+    assert list(v) == ["params", "table", "solver", "autopilot", "zenoh"]  # in this order
+    assert "margin" in out and "ms budget" in out  # the solver reports its measured margin
+    assert "GUIDED_TIMEOUT 3 s" in out and "firmware 4.6.0" in out
+    assert {"GUIDED_TIMEOUT", "AIRSPEED_MIN", "AIRSPEED_MAX", "ROLL_LIMIT_DEG"} <= set(ap.requests)
+
+
+def test_bad_table_is_red_with_its_reason(capsys, tmp_path, zenoh_peer):
+    junk = tmp_path / "orbit.table"
+    junk.write_bytes(b"CRORBTBL" + b"\0" * 100)
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=junk, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and v == {**ALL_PASS, "table": "FAIL"}, out
+    assert "NOT FIT TO FLY: 1 of 5 checks did not pass (table)" in out
+    assert "orbit.table" in out and ("version" in out or "checksum" in out or "truncated" in out)
+
+
+def test_wrong_map_hash_is_red(capsys, good_table, zenoh_peer):
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               map_hash="b" * 64)
+    assert rc == 1 and v["table"] == "FAIL" and "built for another map" in out
+
+
+def test_table_for_other_params_is_red(capsys, tmp_path, params, zenoh_peer):
+    other = make_table(tmp_path / "o.table", params, params_hash="d" * 64)
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=other, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and v["table"] == "FAIL" and "built with other parameters" in out
+
+
+def test_unchecked_map_hash_is_not_fit(capsys, good_table, zenoh_peer, monkeypatch):
+    monkeypatch.delenv("RELAY_MAP_HASH", raising=False)
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               map_hash=None)
+    assert rc == 1 and v["table"] == "FAIL" and "map hash NOT checked" in out
+
+
+def test_wrong_autopilot_kind_is_red(capsys, good_table, zenoh_peer):
+    with StandInAutopilot("px4", version=(1, 15, 0)) as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and v == {**ALL_PASS, "autopilot": "FAIL"}, out
+    assert "expected ArduPilot, but system 1 is PX4" in out and "--autopilot px4" in out
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"GUIDED_TIMEOUT": 30.0}, "GUIDED_TIMEOUT = 30 s must be in [1, 5]"),
+        ({"GUIDED_TIMEOUT": 0.5}, "GUIDED_TIMEOUT = 0.5 s must be in [1, 5]"),
+        ({"AIRSPEED_MIN": 15.0}, "AIRSPEED_MIN = 15 m/s must be in [5, 12]"),
+        ({"AIRSPEED_MAX": 25.0}, "AIRSPEED_MAX = 25 m/s must be in [30, 80]"),
+        ({"ROLL_LIMIT_DEG": 35.0}, "ROLL_LIMIT_DEG = 35 deg must be in [50, 75]"),
+        ({"ROLL_LIMIT_DEG": None}, "ROLL_LIMIT_DEG: no PARAM_VALUE answer"),
+    ],
+)
+def test_autopilot_parameter_out_of_range_is_red(capsys, good_table, zenoh_peer, change, reason):
+    ap_params = {**StandInAutopilot.ARDUPILOT_PARAMS, **change}
+    ap_params = {k: v for k, v in ap_params.items() if v is not None}
+    with StandInAutopilot(params=ap_params) as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and v == {**ALL_PASS, "autopilot": "FAIL"}, out
+    assert reason in out
+
+
+def test_px4_offboard_loss_timeout_and_old_firmware(capsys, good_table, zenoh_peer):
+    with StandInAutopilot("px4", params={"COM_OF_LOSS_T": 1.0}, version=(1, 15, 2)) as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               extra=("--autopilot", "px4"))
+    assert rc == 0 and v == ALL_PASS and "COM_OF_LOSS_T 1 s" in out, out
+    with StandInAutopilot("px4", params={"COM_OF_LOSS_T": 10.0}, version=(1, 12, 0)) as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               extra=("--autopilot", "px4"))
+    assert rc == 1 and v["autopilot"] == "FAIL"
+    assert "COM_OF_LOSS_T = 10 s must be in [0.5, 5]" in out
+    assert "firmware 1.12.0 is older than the supported 1.14.0" in out
+
+
+def test_silent_autopilot_and_no_version_answer(capsys, good_table, zenoh_peer):
+    with StandInAutopilot(answer_version=False) as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and "no AUTOPILOT_VERSION answer" in out
+    nobody = StandInAutopilot()  # bound but never started: nothing answers
+    try:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=nobody.url, connect=zenoh_peer,
+                               extra=("--mavlink-timeout-s", "1"))
+    finally:
+        nobody.conn.close()
+    assert rc == 1 and v["autopilot"] == "FAIL" and "no autopilot heartbeat" in out
+    rc, v, out = preflight(capsys, table=good_table, mavlink="bogus:1", connect=zenoh_peer)
+    assert rc == 1 and v["autopilot"] == "FAIL" and "unknown scheme" in out
+
+
+def test_no_zenoh_peer_is_red(capsys, good_table, tmp_path):
+    dead = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=dead)
+        assert rc == 1 and v == {**ALL_PASS, "zenoh": "FAIL"}, out
+        assert f"no Zenoh router or peer reachable at {dead}" in out
+        cfg = tmp_path / "z.json5"
+        cfg.write_text((ROOT / "companion/deploy/zenoh.json5").read_text())  # the skeleton
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=None,
+                               extra=("--zenoh-config", str(cfg)))
+        assert rc == 1 and v["zenoh"] == "FAIL" and "no Zenoh endpoint to reach" in out
+        cfg.write_text('{ mode: "client", connect: { endpoints: ["' + dead + '"] } }')
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=None,
+                               extra=("--zenoh-config", str(cfg)))
+        assert rc == 1 and v["zenoh"] == "FAIL" and "cannot reach" in out
+
+
+def test_solver_over_budget_is_red(capsys, tmp_path, good_table, zenoh_peer):
+    text = DEFAULT_PARAMS.read_text().replace("tick_s = 0.5 ", "tick_s = 0.00001 ")
+    assert "tick_s = 0.00001" in text
+    fast = tmp_path / "fast.toml"
+    fast.write_text(text)
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               params=fast)
+    assert rc == 1 and v["solver"] == "FAIL" and "exceeds the 0 ms tick budget" in out
+
+
+def test_invalid_params_fail_and_dependent_checks_skip(capsys, tmp_path, good_table, zenoh_peer):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(DEFAULT_PARAMS.read_text().replace("r_d_m = 45.0", "r_d_m = -45.0"))
+    rc, v, out = preflight(capsys, table=good_table, mavlink="udpout:127.0.0.1:9", connect=zenoh_peer,
+                           params=bad)
+    assert rc == 1 and v["params"] == "FAIL" and "r_d_m" in out
+    assert v["table"] == v["solver"] == v["autopilot"] == "SKIP"
+
+
+def test_usage_errors_and_json(capsys, good_table, zenoh_peer, monkeypatch):
+    for var in ("RELAY_PARAMS", "RELAY_TABLE", "RELAY_MAVLINK"):
+        monkeypatch.delenv(var, raising=False)
+    assert main(["preflight", "--params", str(DEFAULT_PARAMS)]) == 2
+    assert "--table, --mavlink required" in capsys.readouterr().err
+    with StandInAutopilot() as ap:
+        rc = main(["preflight", "--params", str(DEFAULT_PARAMS), "--table", str(good_table),
+                   "--mavlink", ap.url, "--map-hash", MAP_HASH, "--connect", zenoh_peer,
+                   "--solver-ticks", "2", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["fit_to_fly"] is True
+    solver = next(c for c in doc["checks"] if c["name"] == "solver")
+    assert solver["data"]["margin_s"] == pytest.approx(solver["data"]["budget_s"] - solver["data"]["worst_tick_s"])
+
+
+def test_defaults_come_from_the_service_env_file(capsys, good_table, zenoh_peer, monkeypatch):
+    with StandInAutopilot() as ap:
+        for k, val in {"RELAY_PARAMS": str(DEFAULT_PARAMS), "RELAY_TABLE": str(good_table),
+                       "RELAY_MAVLINK": ap.url, "RELAY_MAP_HASH": MAP_HASH,
+                       "RELAY_AUTOPILOT": "ardupilot"}.items():
+            monkeypatch.setenv(k, val)
+        rc = main(["preflight", "--connect", zenoh_peer, "--solver-ticks", "2"])
+    assert rc == 0, capsys.readouterr().out
