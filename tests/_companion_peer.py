@@ -129,3 +129,26 @@ class ScriptedAutopilot:
         """Fly straight for dt_s at the current velocity."""
         self.st.x_m += self.st.vx_m_s * dt_s
         self.st.y_m += self.st.vy_m_s * dt_s
+
+
+def make_table(path, origin: GeoOrigin = ORIGIN, *, x0=-600.0, y0=-600.0, size_m=2400.0,
+               step_m=20.0, offset=(0.0, 30.0), height_m=80.0, masked_x_above=None):
+    """A tiny synthetic orbit table (orbit centre = convoy + offset, constant height), written
+    with the tables engineer's writer; ``masked_x_above`` masks cells east of that x."""
+    import numpy as np
+
+    from companion.orbit_table import GridSpec, write_table
+
+    n = int(size_m / step_m) + 1
+    grid = GridSpec(x0, y0, step_m, n, n)
+    off = np.broadcast_to(np.array(offset, dtype=float), (n, n, 2)).copy()
+    h = np.full((n, n), height_m)
+    valid = np.ones((n, n), dtype=bool)
+    if masked_x_above is not None:
+        xs, _ = grid.node_xy()
+        valid[:, xs > masked_x_above] = False
+    return write_table(path, grid=grid, centre_offset_m=off, height_m=h,
+                       height_std_m=np.zeros((n, n)), valid=valid, map_hash="test-map",
+                       params_hash="test-params", height_inflate_std=0.0,
+                       meta={"origin": {"lat_deg": origin.lat_deg, "lon_deg": origin.lon_deg,
+                                        "alt_m": origin.alt_m}})
