@@ -167,3 +167,27 @@ def test_page_is_self_contained():
         text = f.read_text()
         assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), f"{f.name} loads from the network"
         assert "<script src=\"http" not in text and "@import" not in text
+
+
+def test_monitor_checks_in_area_and_leaving_with_its_own_los():
+    umap = wall_map()
+    clock = ManualClock(10.0)
+    st = MonitorState(clock, link=exact_link(umap, 300.0))
+    # convoy at x = 150 (east of the wall), driving west towards it per its planned path
+    tr = m.ConvoyTrackMsg(1, 10.0, (m.TrackPoint(10.0, 150.0, 0.0),),
+                          (m.TrackPoint(12.0, 130.0, 0.0), m.TrackPoint(14.0, 112.0, 0.0)), True, "t")
+    st.on_track(m.encode_track(tr))
+    # the UAV says it is in the area and will stay; it is east of the convoy: true now
+    st.on_status(KEY.format("u1"), status("u1", 1, position_m=(200.0, 0.0, 60.0), in_area=True,
+                                          leaves_area_in_horizon=False))
+    u = st.snapshot()["uavs"][0]
+    assert u["in_area_los"] is True and u["leaves_los"] is None  # no plan yet
+    # its plan crosses to the west of the wall at low height: the monitor sees it leaving
+    plan = m.PlanMsg("u1", 1, 10.0, (m.PlanPoint(11.0, 180.0, 0.0, 60.0), m.PlanPoint(14.0, 60.0, 0.0, 30.0)))
+    st.on_plan("convoy-relay/t/uav/u1/plan", m.encode_plan(plan))
+    assert st.snapshot()["uavs"][0]["leaves_los"] is True
+    # a UAV behind the wall, low: the monitor says not in area whatever the companion says
+    st.on_status(KEY.format("u2"), status("u2", 1, position_m=(50.0, 0.0, 20.0), in_area=True))
+    assert st.snapshot()["uavs"][1]["in_area_los"] is False
+    clock.advance(10.0)
+    assert st.snapshot()["uavs"][0]["in_area_los"] is None  # stale: no verdict

@@ -194,6 +194,33 @@ class MonitorState:
             why += f" (stale or unplaced: {', '.join(sorted(stale_uavs))})"
         return {"state": "connected" if ok else "broken", "why": why, "path": path, "links": links}
 
+    def _los_check(self, u: UavView, now: float) -> tuple[bool | None, bool | None]:
+        """The monitor's own ground-truth check of a UAV: (in area now, leaves in horizon).
+
+        In area = LOS and range from the convoy antenna to the UAV; leaves = some point of the
+        UAV's plan is out of LOS/range of where the track puts the convoy at that time.
+        None where the data to decide is missing or stale.
+        """
+        s, t = u.status, self.track
+        if (self.link is None or s is None or s.position_m is None or t is None
+                or now - u.status_rx_s > self.stale_s or now - self.track_rx_s > self.stale_s):
+            return None, None
+        c = t.recent[-1]
+        ant = self.convoy_antenna_m
+        now_in = self.link((c.x_m, c.y_m, ant), s.position_m)
+        if u.plan is None or now - u.plan_rx_s > self.stale_s:
+            return now_in, None
+        pts = (*t.recent, *t.planned)
+        tt = np.array([p.t_s for p in pts])
+        xs, ys = np.array([p.x_m for p in pts]), np.array([p.y_m for p in pts])
+        leaves = False
+        for q in u.plan.points:
+            cx, cy = float(np.interp(q.t_s, tt, xs)), float(np.interp(q.t_s, tt, ys))
+            if not self.link((cx, cy, ant), (q.x_m, q.y_m, q.z_m)):
+                leaves = True
+                break
+        return now_in, leaves
+
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             now = self.clock.now()
@@ -214,6 +241,7 @@ class MonitorState:
                 page = self._age(u.plan_rx_s, now)
                 failures = {k: v for k, v in (s.counters.items() if s else ())
                             if v and any(w in k.lower() for w in FAILURE_WORDS)}
+                los_in, los_leaves = self._los_check(u, now)
                 uavs.append({
                     "id": uid,
                     "alive": u.alive,
@@ -224,6 +252,7 @@ class MonitorState:
                     "orbit": list(s.orbit) if s and s.orbit else None,
                     "in_area": s.in_area if s else None,
                     "leaves_area_in_horizon": s.leaves_area_in_horizon if s else None,
+                    "in_area_los": los_in, "leaves_los": los_leaves,
                     "solve_ms": s.solve_ms if s else None,
                     "counters": dict(s.counters) if s else {},
                     "failures": failures,

@@ -2,8 +2,8 @@
 intermediate relay on the paper's three cases: how often the whole chain GCS - relay - UAV -
 convoy is connected (ideal flight on the desired orbits; exact LOS and range).
 
-The GCS for the cases stands at ``GCS_XYZ`` (the south-west of the default map, 10 m mast),
-one base for all three drives; the figure depends on that choice.
+The GCS for the cases stands at ``GCS_XYZ`` (the south-west corner of the default map, 10 m
+mast, as in sim.mission), one base for all three drives; the figure depends on that choice.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import threading
 import time
 from typing import Any
 
-GCS_XYZ = (60.0, 60.0, 10.0)
+GCS_XYZ = (20.0, 30.0, 10.0)  # the same as sim.mission.MissionConfig.gcs_xyz
 
 
 def _track_latency(n: int) -> dict[str, float]:
