@@ -388,32 +388,57 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv,
     return False, np.nan, np.nan, np.nan
 
 
-def _orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+@njit(cache=True)
+def _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, tables, out, code,
+               x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    cosv, sinv, ux, uy = tables
+    cx, cy = xy[i, 0], xy[i, 1]
+    hb = tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+    out[i, 4] = hb
+    h0 = max(h_min, hb + eps2)
+    if h0 > h_max or h0 - za >= r:
+        code[i] = TOO_TALL
+        return
+    tau = (h0 - za) / math.sqrt(r * r - (h0 - za) ** 2)
+    m = horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+    ok, px, py, h = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv, ux, uy)
+    if ok:
+        out[i, 0] = px
+        out[i, 1] = py
+        out[i, 2] = h
+        out[i, 3] = r_d
+    else:
+        code[i] = NO_HEIGHT
+
+
+@njit(cache=True)
+def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
                  x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    """Desired orbits for (N, 2) positions: out (N, 5) = centre x, y, height, radius, tallest
+    building in range; code (N,) = OK / NO_HEIGHT / TOO_TALL. ``skip`` rows stay NaN."""
     npos = xy.shape[0]
-    cosv, sinv, ux, uy = section_tables(n)
+    tables = section_tables(n)
+    out = np.full((npos, 5), np.nan)
+    code = np.zeros(npos, dtype=np.int64)
+    for i in range(npos):
+        if not skip[i]:
+            _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, tables, out, code,
+                       x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+    return out, code
+
+
+@njit(cache=True, parallel=True)
+def orbits_batch_par(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+                     x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+    """:func:`orbits_batch` on numba threads."""
+    npos = xy.shape[0]
+    tables = section_tables(n)
     out = np.full((npos, 5), np.nan)
     code = np.zeros(npos, dtype=np.int64)
     for i in prange(npos):
-        if skip[i]:
-            continue
-        cx, cy = xy[i, 0], xy[i, 1]
-        hb = tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
-        out[i, 4] = hb
-        h0 = max(h_min, hb + eps2)
-        if h0 > h_max or h0 - za >= r:
-            code[i] = TOO_TALL
-            continue
-        tau = (h0 - za) / math.sqrt(r * r - (h0 - za) ** 2)
-        m = horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
-        ok, px, py, h = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv, ux, uy)
-        if ok:
-            out[i, 0] = px
-            out[i, 1] = py
-            out[i, 2] = h
-            out[i, 3] = r_d
-        else:
-            code[i] = NO_HEIGHT
+        if not skip[i]:
+            _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, tables, out, code,
+                       x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
     return out, code
 
 
@@ -454,23 +479,29 @@ def _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, c
     return False
 
 
-def _visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+@njit(cache=True)
+def _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+    px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
+    ddx, ddy, ddz = px - cx, py - cy, pz - cz
+    if ddx * ddx + ddy * ddy + ddz * ddz > r * r or pz < 0.0 or pz < roof[i]:
+        return
+    out[i] = not _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
+
+
+@njit(cache=True)
+def visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
     """Exact LOS + range from (cx, cy, cz) to each point; ``roof`` = height of the tallest
     footprint containing each point (0 if none)."""
-    npts = pts.shape[0]
-    out = np.zeros(npts, dtype=np.bool_)
-    for i in prange(npts):
-        px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
-        ddx, ddy, ddz = px - cx, py - cy, pz - cz
-        if ddx * ddx + ddy * ddy + ddz * ddz > r * r or pz < 0.0 or pz < roof[i]:
-            continue
-        out[i] = not _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
+    out = np.zeros(pts.shape[0], dtype=np.bool_)
+    for i in range(pts.shape[0]):
+        _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
     return out
 
 
-# serial and threaded builds of the batch kernels (a thread pool costs ~20 ms a call on a
-# loaded machine, so small batches run serially)
-orbits_batch = njit(cache=True)(_orbits_batch)
-orbits_batch_par = njit(cache=True, parallel=True)(_orbits_batch)
-visible_batch = njit(cache=True)(_visible_batch)
-visible_batch_par = njit(cache=True, parallel=True)(_visible_batch)
+@njit(cache=True, parallel=True)
+def visible_batch_par(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+    """:func:`visible_batch` on numba threads."""
+    out = np.zeros(pts.shape[0], dtype=np.bool_)
+    for i in prange(pts.shape[0]):
+        _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
+    return out
