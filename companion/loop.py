@@ -146,7 +146,8 @@ class Companion:
         self.cost_timer = cost_timer
         self.expect_pair = expect_pair
         # Far from the orbit the 3 s NMPC horizon cannot plan the way there: LVFG (globally
-        # convergent) flies the approach, the NMPC takes over inside half that distance.
+        # convergent, circling the way the NMPC does) flies the approach; the NMPC takes over
+        # inside a quarter of that distance, already on the orbit and turning its way.
         n_ts = params.nmpc.horizon * params.nmpc.ts_s
         self.approach_m = approach_m if approach_m is not None else 2.0 * params.uav.v0_m_s * n_ts
         self.approaching = False
@@ -304,7 +305,7 @@ class Companion:
         far = max(far, abs(state.z_m - float(lookup.height_m[0])))
         if not math.isfinite(far) or far > self.approach_m:
             self.approaching = True
-        elif far < 0.5 * self.approach_m:
+        elif far < 0.25 * self.approach_m:
             self.approaching = False
         laws = (self.fallback,) if self.approaching else (self.guidance, self.fallback)
         for g in laws:
@@ -411,6 +412,7 @@ class Companion:
             c = out.command
             rec["cmd"] = [round(v, 3) for v in (c.airspeed_m_s, c.turn_rate_rad_s,
                                                 c.climb_rate_m_s)]
+            rec["u_wgamma"] = round(c.path_angle_rate_rad_s, 4)  # Table II's u_gamma effort
             rec["guidance"] = "approach" if self.approaching else out.status.value
             rec["solve_ms"] = round(out.solve_time_s * 1e3, 2)
         if sent:
