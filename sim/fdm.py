@@ -116,9 +116,12 @@ class Trim:
     elevator: float
     throttle: float
     aileron: float
+    rudder: float
     alpha_rad: float
     pitch_rad: float
 
+
+_TRIM_CACHE: dict[tuple[str, float], Trim] = {}
 
 _PROPS = (
     "simulation/sim-time-sec", "position/lat-geod-deg", "position/long-gc-deg",
@@ -148,6 +151,14 @@ class Fdm:
         self._get: Callable[..., float] = self._f.get_property_value
         self._set: Callable[..., Any] = self._f.set_property_value
         self._ground_m = 0.0
+        self._wind = Wind()
+        pm = self._f.get_property_manager()
+        self._nodes = [pm.get_node(p) for p in _PROPS]
+        self._ctl = [pm.get_node(p) for p in (
+            "fcs/aileron-cmd-norm", "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm",
+            "fcs/throttle-cmd-norm")]
+        if any(n is None for n in (*self._nodes, *self._ctl)):
+            raise FdmError(f"aircraft {aircraft!r} lacks a property this wrapper reads")
 
     def __enter__(self) -> Fdm:
         return self
@@ -157,6 +168,7 @@ class Fdm:
 
     def close(self) -> None:
         self._get = self._set = _closed  # JSBSim frees on garbage collection
+        self._nodes = self._ctl = []
 
     # --- initial conditions ----------------------------------------------------------------
     def reset(
@@ -185,22 +197,29 @@ class Fdm:
         s("ic/long-gc-deg", lon_deg)
         s("ic/h-sl-ft", alt_amsl_m / FT)
         s("ic/psi-true-deg", heading_deg)
-        s("ic/alpha-rad", alpha_rad)
-        s("ic/beta-rad", 0.0)
         s("ic/phi-rad", roll_rad)
-        s("ic/gamma-rad", 0.0)
-        s("ic/vt-fps", airspeed_m_s / FT)
+        s("ic/theta-rad", alpha_rad)
+        # ground velocity = air velocity along the heading + the wind (JSBSim's IC would
+        # ignore a wind that it has not yet run with)
+        wn, we, wd = self._wind.ned_m_s
+        hdg = math.radians(heading_deg)
+        s("ic/vn-fps", (airspeed_m_s * math.cos(hdg) + wn) / FT)
+        s("ic/ve-fps", (airspeed_m_s * math.sin(hdg) + we) / FT)
+        s("ic/vd-fps", wd / FT)
         s("ic/p-rad_sec", 0.0)
         s("ic/q-rad_sec", 0.0)
         s("ic/r-rad_sec", 0.0)
         self.set_controls(0.0, elevator, 0.0, throttle)
         s("propulsion/set-running", -1)
+        self.set_wind(self._wind)  # so that the initial ground velocity includes the wind
         if not self._f.run_ic():
             raise FdmError("JSBSim rejected the initial conditions")
         s("position/terrain-elevation-asl-ft", ground_amsl_m / FT)
+        self.set_wind(self._wind)  # run_ic clears the wind
 
     # --- wind --------------------------------------------------------------------------------
     def set_wind(self, wind: Wind) -> None:
+        self._wind = wind
         n, e, d = wind.ned_m_s
         s = self._set
         s("atmosphere/wind-north-fps", n / FT)
@@ -232,11 +251,11 @@ class Fdm:
 
     # --- stepping ------------------------------------------------------------------------------
     def set_controls(self, aileron: float, elevator: float, rudder: float, throttle: float) -> None:
-        s = self._set
-        s("fcs/aileron-cmd-norm", _clip(aileron, -1.0, 1.0))
-        s("fcs/elevator-cmd-norm", _clip(elevator, -1.0, 1.0))
-        s("fcs/rudder-cmd-norm", _clip(rudder, -1.0, 1.0))
-        s("fcs/throttle-cmd-norm", _clip(throttle, 0.0, 1.0))
+        a, e, r, t = self._ctl
+        a.set_double_value(_clip(aileron, -1.0, 1.0))
+        e.set_double_value(_clip(elevator, -1.0, 1.0))
+        r.set_double_value(_clip(rudder, -1.0, 1.0))
+        t.set_double_value(_clip(throttle, 0.0, 1.0))
 
     def step(self, n: int = 1) -> None:
         run = self._f.run
@@ -245,9 +264,8 @@ class Fdm:
                 raise FdmError("JSBSim stopped")
 
     def state(self) -> FdmState:
-        g = self._get
-        v = [g(p) for p in _PROPS]
-        if not all(math.isfinite(x) for x in v):
+        v = [n.get_double_value() for n in self._nodes]
+        if not math.isfinite(sum(v)):
             raise FdmError("JSBSim state is not finite (the model diverged)")
         return FdmState(
             t_s=v[0], lat_deg=v[1], lon_deg=v[2], alt_amsl_m=v[3] * FT, alt_agl_m=v[4] * FT,
@@ -262,45 +280,96 @@ class Fdm:
         return float(self._get(name))
 
     # --- trim ----------------------------------------------------------------------------------
+    def start_trimmed(self, lat_deg: float, lon_deg: float, alt_amsl_m: float,
+                      heading_deg: float, airspeed_m_s: float,
+                      ground_amsl_m: float = 0.0) -> Trim:
+        """Start in level trimmed flight exactly at a point and heading (air start).
+
+        The trim (wind-free, cached per airspeed and aircraft) is flown somewhere, then the
+        aircraft is re-initialised here with the trimmed angle of attack and controls; the
+        propeller spins up within about 0.5 s (JSBSim's run_ic stops it).
+        """
+        key = (self.aircraft, round(airspeed_m_s, 3))
+        tr = _TRIM_CACHE.get(key)
+        if tr is None:
+            wind = self._wind
+            self.set_wind(Wind())
+            tr = self.trim(airspeed_m_s, alt_amsl_m=alt_amsl_m)
+            self.set_wind(wind)
+            _TRIM_CACHE[key] = tr
+        self.reset(lat_deg, lon_deg, alt_amsl_m, heading_deg, airspeed_m_s,
+                   ground_amsl_m=ground_amsl_m, alpha_rad=tr.alpha_rad, elevator=tr.elevator,
+                   throttle=tr.throttle)
+        self.set_controls(tr.aileron, tr.elevator, tr.rudder, tr.throttle)
+        return tr
+
     def trim_level(self, airspeed_m_s: float, alt_amsl_m: float = 200.0,
                    lat_deg: float = 51.9, lon_deg: float = 4.45, heading_deg: float = 0.0) -> Trim:
-        """Wings-level, constant-altitude trim at a true airspeed.
+        """Wings-level, constant-altitude trim at a true airspeed (see :meth:`trim`)."""
+        return self.trim(airspeed_m_s, alt_amsl_m=alt_amsl_m, lat_deg=lat_deg, lon_deg=lon_deg,
+                         heading_deg=heading_deg)
 
-        JSBSim's own trim does not converge with the brushless-motor propeller model (it sees
-        "udot not trimmable"), so this settles the aircraft with slow integral loops on
-        elevator (flight-path angle) and throttle (airspeed), averages the last second, and
-        re-initialises the aircraft exactly at those controls and angle of attack.
+    def trim(self, airspeed_m_s: float, *, bank_rad: float = 0.0, throttle: float | None = None,
+             alt_amsl_m: float = 200.0, lat_deg: float = 51.9, lon_deg: float = 4.45,
+             heading_deg: float = 0.0, settle_s: float = 80.0) -> Trim:
+        """Steady flight at a true airspeed and bank: level (``throttle=None``: throttle is
+        trimmed) or at a fixed throttle (the elevator holds the airspeed; it climbs or sinks).
+
+        JSBSim's own trim does not converge with the brushless-motor propeller model (it
+        reports "udot doesn't appear to be trimmable"), so this settles the aircraft with
+        slow integral loops on elevator, throttle, aileron (bank) and rudder (sideslip),
+        averages the last 3 s and leaves the aircraft in that settled state with the controls
+        FROZEN at the averages: what follows is open-loop flight.
         """
         if not (5.0 <= airspeed_m_s <= 40.0):
             raise FdmError(f"trim airspeed {airspeed_m_s!r} m/s outside 5..40")
-        alpha, elev, thr, ail = 0.0, -0.1, 0.3, 0.0
-        self.reset(lat_deg, lon_deg, alt_amsl_m, heading_deg, airspeed_m_s,
-                   alpha_rad=alpha, elevator=elev, throttle=thr)
-        n = int(round(40.0 / self.dt_s))
-        avg = int(round(3.0 / self.dt_s))
-        acc = [0.0] * 5
+        if not (abs(bank_rad) <= math.radians(70.0)):
+            raise FdmError(f"trim bank {bank_rad!r} rad outside +-70 deg")
+        if throttle is not None and not (0.0 <= throttle <= 1.0):
+            raise FdmError(f"trim throttle {throttle!r} outside 0..1")
+        elev, thr, ail, rud = -0.1, 0.3 if throttle is None else throttle, 0.0, 0.0
+        pitch_t = 0.0
+        self.reset(lat_deg, lon_deg, alt_amsl_m, heading_deg, airspeed_m_s, elevator=elev,
+                   throttle=thr, roll_rad=bank_rad)
+        dt = self.dt_s
+        n = int(round(settle_s / dt))
+        avg = int(round(3.0 / dt))
+        acc = [0.0] * 7
         for i in range(n):
             st = self.state()
             gamma = math.asin(_clip(st.climb_m_s / max(st.airspeed_m_s, 1.0), -1.0, 1.0))
-            # elevator: nose-up command is negative; drive gamma and pitch rate to zero
-            elev += self.dt_s * (1.5 * gamma + 0.3 * (st.alt_amsl_m - alt_amsl_m) / 20.0)
-            elev_cmd = elev + 0.3 * st.q_rad_s + 0.8 * gamma
-            thr = _clip(thr + self.dt_s * 0.08 * (airspeed_m_s - st.airspeed_m_s), 0.0, 1.0)
-            ail += self.dt_s * (-0.5 * st.roll_rad)
-            ail_cmd = ail - 1.0 * st.roll_rad - 0.1 * st.p_rad_s
-            self.set_controls(ail_cmd, elev_cmd, 0.0, thr)
+            dv = st.airspeed_m_s - airspeed_m_s
+            if throttle is None:
+                # elevator (nose-up is negative) holds gamma = 0, throttle holds the airspeed
+                elev += dt * (1.5 * gamma + 0.3 * (st.alt_amsl_m - alt_amsl_m) / 20.0)
+                elev_cmd = elev + 0.3 * st.q_rad_s + 0.8 * gamma
+                thr = _clip(thr - dt * 0.08 * dv, 0.0, 1.0)
+            else:
+                # a pitch target holds the airspeed (too fast -> nose up), elevator the pitch
+                pitch_t = _clip(pitch_t + dt * 0.04 * dv, -0.5, 0.7)
+                elev += dt * 0.5 * (st.pitch_rad - pitch_t)
+                elev_cmd = elev + 1.5 * (st.pitch_rad - pitch_t) + 0.3 * st.q_rad_s
+            e_bank = bank_rad - st.roll_rad
+            ail += dt * 2.0 * e_bank
+            ail_cmd = ail + 2.0 * e_bank - 0.1 * st.p_rad_s
+            rud -= dt * 2.0 * st.beta_rad
+            rud_cmd = rud - 1.0 * st.beta_rad
+            self.set_controls(ail_cmd, elev_cmd, rud_cmd, thr)
             self.step()
             if i >= n - avg:
-                for k, x in enumerate((elev_cmd, thr, ail_cmd, st.alpha_rad, 1.0)):
+                for k, x in enumerate((elev_cmd, thr, ail_cmd, rud_cmd, st.alpha_rad,
+                                       st.pitch_rad, 1.0)):
                     acc[k] += x
-        elev, thr, ail, alpha = (a / acc[4] for a in acc[:4])
+        elev, thr, ail, rud, alpha, pitch = (a / acc[6] for a in acc[:6])
         st = self.state()
-        if abs(st.airspeed_m_s - airspeed_m_s) > 1.0 or abs(st.climb_m_s) > 0.5:
-            raise FdmError(f"trim at {airspeed_m_s} m/s did not settle "
-                           f"(airspeed {st.airspeed_m_s:.1f} m/s, climb {st.climb_m_s:.2f} m/s)")
-        # leave the aircraft in its settled state with the controls frozen at the trim values
-        self.set_controls(ail, elev, 0.0, thr)
-        return Trim(airspeed_m_s, elev, thr, ail, alpha, st.pitch_rad)
+        bad_climb = throttle is None and abs(st.climb_m_s) > 0.5
+        if abs(st.airspeed_m_s - airspeed_m_s) > 1.0 or bad_climb or \
+                abs(st.roll_rad - bank_rad) > math.radians(3.0):
+            raise FdmError(f"trim at {airspeed_m_s} m/s, bank {math.degrees(bank_rad):.0f} deg "
+                           f"did not settle (airspeed {st.airspeed_m_s:.1f} m/s, climb "
+                           f"{st.climb_m_s:.2f} m/s, bank {math.degrees(st.roll_rad):.1f} deg)")
+        self.set_controls(ail, elev, rud, thr)
+        return Trim(airspeed_m_s, elev, thr, ail, rud, alpha, pitch)
 
 
 def _closed(*_a: object) -> float:

@@ -68,6 +68,7 @@ class MavlinkEndpoint:
         self._udp_parser.robust_parsing = True
         self.rx_count = 0
         self.bad_count = 0
+        self._polls = 0
         try:
             if udp_port >= 0:
                 self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -155,8 +156,9 @@ class MavlinkEndpoint:
                     break  # e.g. ICMP port unreachable from a client that went away
                 self._udp_peer = addr
                 out += self._parse(self._udp_parser, data)
+        self._polls += 1
         if self._tcp is not None:
-            while True:
+            while self._polls % 6 == 0:  # new TCP clients are looked for at 10 Hz
                 try:
                     s, _ = self._tcp.accept()
                 except (BlockingIOError, InterruptedError, OSError):
@@ -195,6 +197,7 @@ class Telemetry:
         self.ep = ep
         self.rates = dict(DEFAULT_RATES_HZ)
         self._next: dict[str, float] = dict.fromkeys(self.rates, 0.0)
+        self._due = 0.0
         self.epoch_unix_s = time.time() if epoch_unix_s is None else epoch_unix_s
         self.int_params: frozenset[str] = frozenset(getattr(vehicle.p, "INT_PARAMS", ()))
 
@@ -253,6 +256,7 @@ class Telemetry:
         else:
             self.rates[name] = min(1e6 / interval_us, 50.0)
         self._next[name] = self.v.t_s
+        self._due = min(self._due, self.v.t_s)
         return mav.MAV_RESULT_ACCEPTED
 
     def decode_param(self, name: str, value: float) -> float:
@@ -292,11 +296,14 @@ class Telemetry:
 
     def tick(self, t_s: float) -> None:
         self.flush()
+        if t_s < self._due:
+            return
         for name, rate in self.rates.items():
             if rate <= 0.0 or t_s < self._next[name]:
                 continue
             self._next[name] = max(self._next[name] + 1.0 / rate, t_s)
             self.send_one(_MSG_IDS[name])
+        self._due = min((self._next[n] for n, r in self.rates.items() if r > 0), default=1e18)
 
     def send_one(self, msg_id: int) -> bool:
         name = _ID_TO_NAME.get(msg_id)

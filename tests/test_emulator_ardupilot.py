@@ -290,3 +290,20 @@ def test_port_convention_and_bad_config() -> None:
         World([_cfg(params={"NO_SUCH": 1.0})])
     with pytest.raises(ValueError, match="system ids"):
         World([_cfg(), _cfg()])
+
+
+def test_air_start_at_its_spot_and_heading() -> None:
+    cfg = _cfg(start="air", start_offset_ne_m=(200.0, -100.0), start_heading_deg=135.0,
+               start_alt_m=80.0)
+    with World([cfg], speedup=None) as w:
+        link = Link(w)
+        link.pump(0.5)
+        g = link.last("GLOBAL_POSITION_INT")
+        v = w.vehicles[0].vehicle
+        n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+        assert math.hypot(n - 200.0, e + 100.0) < 20.0
+        assert abs(angle_diff_deg(g.hdg / 100.0, 135.0)) < 5.0
+        assert abs(link.rel_alt_m() - 80.0) < 3.0
+        assert link.mode() == GUIDED
+        assert link.last("HEARTBEAT").base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+        link.close()

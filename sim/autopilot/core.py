@@ -14,8 +14,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import numpy as np
-
 from companion.frames import GeoOrigin
 from sim.autopilot.loops import Demand, InnerLoops, Limits, clip, heading_bank, loiter_bank, wrap_pi
 from sim.fdm import Fdm, FdmState, Wind
@@ -130,6 +128,12 @@ class Vehicle:
         self.cfg = cfg
         self.p = personality
         self.origin = GeoOrigin(*cfg.home)
+        # local tangent plane about home, linearised once from GeoOrigin (mm-accurate over
+        # the few km a relay mission spans; the hot loop must not call numpy per tick)
+        lat0, lon0, alt0 = cfg.home
+        e0 = self.origin.to_enu(lat0, lon0, alt0)
+        self._n_per_deg = float(self.origin.to_enu(lat0 + 1e-3, lon0, alt0)[1] - e0[1]) * 1e3
+        self._e_per_deg = float(self.origin.to_enu(lat0, lon0 + 1e-3, alt0)[0] - e0[0]) * 1e3
         self.params: dict[str, float] = personality.default_params()
         for k, val in cfg.params.items():
             if k not in self.params:
@@ -152,10 +156,10 @@ class Vehicle:
         self._state: FdmState | None = None
         self.launch_heading_rad = math.radians(cfg.start_heading_deg)
         if cfg.start == "air":
-            n0, e0 = cfg.start_offset_ne_m
-            lat, lon, _ = self.origin.to_geodetic(np.array([e0, n0, 0.0]))
-            self.fdm.trim_level(cfg.start_airspeed_m_s, cfg.home[2] + cfg.start_alt_m,
-                                float(lat), float(lon), cfg.start_heading_deg)
+            lat, lon = self.latlon_of(*cfg.start_offset_ne_m)
+            self.fdm.start_trimmed(lat, lon, cfg.home[2] + cfg.start_alt_m,
+                                   cfg.start_heading_deg, cfg.start_airspeed_m_s,
+                                   ground_amsl_m=cfg.home[2])
             self.armed = True
             self.flying = True
             self.mode = personality.air_start_mode(self)
@@ -208,16 +212,15 @@ class Vehicle:
         return self._state
 
     def ne_of(self, st: FdmState) -> tuple[float, float]:
-        enu = self.origin.to_enu(st.lat_deg, st.lon_deg, st.alt_amsl_m)
-        return float(enu[1]), float(enu[0])
+        return self.ne_of_latlon(st.lat_deg, st.lon_deg)
 
     def ne_of_latlon(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
-        enu = self.origin.to_enu(lat_deg, lon_deg, self.cfg.home[2])
-        return float(enu[1]), float(enu[0])
+        h = self.cfg.home
+        return (lat_deg - h[0]) * self._n_per_deg, (lon_deg - h[1]) * self._e_per_deg
 
     def latlon_of(self, north_m: float, east_m: float) -> tuple[float, float]:
-        lat, lon, _ = self.origin.to_geodetic(np.array([east_m, north_m, 0.0]))
-        return float(lat), float(lon)
+        h = self.cfg.home
+        return h[0] + north_m / self._n_per_deg, h[1] + east_m / self._e_per_deg
 
     @property
     def home_alt_amsl_m(self) -> float:
@@ -274,8 +277,8 @@ class Vehicle:
 
     def step(self, t_s: float, dt_s: float) -> None:
         self.t_s = t_s
-        self._state = None
         if not self.flying:
+            self._state = None
             if self.armed and self.p.ready_to_launch(self):
                 self.launch()
             else:

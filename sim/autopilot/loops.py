@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from sim.fdm import FdmState, G
 
 # Throttle needed for level flight against true airspeed (from Fdm.trim_level on relay_uav).
-_THR_TRIM = ((10.0, 0.30), (12.0, 0.33), (15.0, 0.434), (20.0, 0.548), (25.0, 0.688),
-             (30.0, 0.837), (35.0, 0.95))
+_THR_TRIM = ((10.0, 0.36), (12.0, 0.35), (15.0, 0.388), (20.0, 0.581), (25.0, 0.721),
+             (30.0, 0.897), (33.0, 1.0))
 
 
 def clip(x: float, lo: float, hi: float) -> float:

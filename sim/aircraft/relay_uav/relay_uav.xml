@@ -3,7 +3,7 @@
   relay_uav: a small electric fixed-wing relay UAV for convoy-relay SITL.
 
   Size and weight: 3.0 kg, 2.0 m span, 0.25 m mean chord (S = 0.50 m^2, AR = 8),
-  one 750 kV brushless motor on 4S (about 550 W at full throttle) with a 13x8 propeller in the nose. Wing loading 5.9 kg/m^2:
+  one 750 kV brushless motor on 4S (about 500 W at full throttle) with a 13x10 propeller in the nose. Wing loading 5.9 kg/m^2:
   stall (CL_max 1.12) about 8.4 m/s, cruise 20 m/s (CL 0.24), top speed above 30 m/s.
 
   SOURCES OF THE COEFFICIENTS
@@ -25,8 +25,8 @@
        with sin(alpha - alpha_stall)), 90 deg CD 1.28 (flat plate).
   [MASS] Inertias scaled from [BM]'s Aerosonde (Jx 0.8244, Jy 1.135, Jz 1.759,
        Jxz 0.1204 kg m^2 at 13.5 kg, 2.9 m span) by m * b^2 (factor 0.1057).
-  [PROP] Engines/relay_prop_13x8.xml: APC 18x8E PER3 data (shipped with JSBSim) stretched
-       to a 13x8 pitch ratio; see that file.
+  [PROP] Engines/relay_prop_13x10.xml: APC 18x8E PER3 data (shipped with JSBSim) stretched
+       to a 13x10 pitch ratio; see that file.
   Control surfaces: +-25 deg, servo lag 1/30 s, rate 6 rad/s (typical digital servos).
 -->
 <fdm_config name="relay_uav" version="2.0" release="BETA"
@@ -99,7 +99,7 @@
 
   <propulsion>
     <engine file="relay_motor_bldc">
-      <thruster file="relay_prop_13x8">
+      <thruster file="relay_prop_13x10">
         <location unit="M"> <x> -0.02 </x> <y> 0 </y> <z> 0 </z> </location>
         <orient unit="DEG"> <roll> 0 </roll> <pitch> 0 </pitch> <yaw> 0 </yaw> </orient>
         <sense> 1 </sense>
