@@ -153,8 +153,8 @@ class Fdm:
         self._ground_m = 0.0
         self._wind = Wind()
         pm = self._f.get_property_manager()
-        self._nodes = [pm.get_node(p) for p in _PROPS]
-        self._ctl = [pm.get_node(p) for p in (
+        self._nodes: list[Any] = [pm.get_node(p) for p in _PROPS]
+        self._ctl: list[Any] = [pm.get_node(p) for p in (
             "fcs/aileron-cmd-norm", "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm",
             "fcs/throttle-cmd-norm")]
         if any(n is None for n in (*self._nodes, *self._ctl)):
