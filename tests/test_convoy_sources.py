@@ -243,3 +243,50 @@ def test_mavlink_global_position_int_with_lost_fix_and_jump():
     assert "jump" in rest[0].reason  # (0, 0) is 200 m from the last good fix in 3 s
     assert "lat = lon = 0" in rest[1].reason
     assert src.counters["no_fix"] == 2 and src.counters["jump"] == 2
+
+
+# --- a planned route for a live source -----------------------------------------------------
+class _Scripted:
+    """A boundary stand-in for a live source: yields the given fixes (unit test of the wrapper)."""
+
+    def __init__(self, fixes):
+        self.name, self.counters, self._fixes = "live", __import__("collections").Counter(), list(fixes)
+
+    def poll(self, now_s):
+        return [self._fixes.pop(0)] if self._fixes else []
+
+    def planned(self, now_s, horizon_s, step_s):
+        return []
+
+    def close(self):
+        self.closed = True
+
+
+def test_planned_route_ahead_of_the_live_position():
+    from gcs_bridge.sources.plan import PlannedSource, project
+
+    route = _route()  # (0,0) -> (50,0) in 10 s -> (50,50) in 10 s
+    assert project(route, 25.0, 3.0) == (pytest.approx(5.0), pytest.approx(3.0))
+    src = PlannedSource(_Scripted([Fix(100.0, 40.0, 2.0), Fix(101.0, 0.0, 0.0, False, "lost"),
+                                   Fix(102.0, 200.0, 200.0)]), route, max_off_m=30.0)
+    src.poll(100.0)
+    plan = src.planned(100.0, horizon_s=4.0, step_s=1.0)
+    assert [p.t_s for p in plan] == [101.0, 102.0, 103.0, 104.0]
+    assert (plan[0].x_m, plan[0].y_m) == (pytest.approx(45.0), pytest.approx(0.0))
+    assert (plan[-1].x_m, plan[-1].y_m) == (pytest.approx(50.0), pytest.approx(10.0))
+    src.poll(101.0)  # a flagged fix does not move the projection
+    assert src.planned(101.0, 1.0, 1.0)[0].x_m == pytest.approx(45.0)
+    src.poll(102.0)  # off the planned road: no plan, counted
+    assert src.planned(102.0, 4.0, 1.0) == [] and src.counters["off_plan"] == 1
+    assert src.name == "live+plan:t"
+    src.close()
+    assert src.source.closed
+
+
+def test_cli_plan_is_only_for_live_sources(tmp_path, capsys):
+    from gcs_bridge.cli import main
+
+    r = tmp_path / "r.csv"
+    r.write_text("t_s,x_m,y_m\n0,0,0\n1,1,0\n")
+    assert main(["convoy", "--route", str(r), "--plan", str(r)]) == 2
+    assert "--plan is for live sources" in capsys.readouterr().err

@@ -58,6 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-speed", type=float, default=MAX_CONVOY_SPEED_M_S, help="faster than this (m/s) is a bad jump")
     p.add_argument("--origin", default=None, metavar="LAT,LON[,ALT]", help="WGS84 origin of the local frame (default: the default map's)")
     p.add_argument("--sysid", type=int, default=None, help="MAVLink: only this system id")
+    p.add_argument("--plan", default=None, metavar="FILE",
+                   help="MAVLink/NMEA: the planned route (CSV/GeoJSON); the path ahead of the live position is published as the planned path")
     p.add_argument("--horizon", type=float, default=20.0, help="planned path this many seconds ahead (route sources)")
     p.add_argument("--recent", type=float, default=10.0, help="recent points over this many seconds")
     p.add_argument("--fix-timeout", type=float, default=2.0, help="no good fix this long: flag the track")
@@ -88,20 +90,31 @@ def _origin(text: str | None) -> GeoOrigin:
 
 def _source(args: argparse.Namespace) -> ConvoySource | Route:
     """The live source, or the route to play (its start time is known only later)."""
+    if args.plan and (args.route or args.case):
+        raise ValueError("--plan is for live sources (--mavlink, --nmea); a route plans itself")
     if args.route:
         return load_route(args.route, speed_m_s=args.speed,
                           origin=_origin(args.origin) if args.origin else None,
                           max_speed_m_s=args.max_speed)
     if args.case:
         return builtin_route(args.case)
+    plan = load_route(args.plan, speed_m_s=args.speed, origin=_origin(args.origin) if args.origin else None,
+                      max_speed_m_s=args.max_speed) if args.plan else None
+    live: ConvoySource
     if args.mavlink:
         from gcs_bridge.sources.mavlink import MavlinkSource
 
-        return MavlinkSource(args.mavlink, _origin(args.origin), sysid=args.sysid,
+        live = MavlinkSource(args.mavlink, _origin(args.origin), sysid=args.sysid,
                              max_speed_m_s=args.max_speed)
-    from gcs_bridge.sources.nmea import NmeaSource
+    else:
+        from gcs_bridge.sources.nmea import NmeaSource
 
-    return NmeaSource(args.nmea, _origin(args.origin), max_speed_m_s=args.max_speed)
+        live = NmeaSource(args.nmea, _origin(args.origin), max_speed_m_s=args.max_speed)
+    if plan is None:
+        return live
+    from gcs_bridge.sources.plan import PlannedSource
+
+    return PlannedSource(live, plan)
 
 
 def run(args: argparse.Namespace) -> int:
