@@ -67,11 +67,13 @@ def test_install_into_prefix_writes_unit_and_config_skeleton(tmp_path, capsys):
 def test_every_variable_execstart_uses_is_in_the_env_file(tmp_path):
     assert install(tmp_path) == 0
     unit = read_unit((tmp_path / "etc/systemd/system/relay-companion.service").read_text())
-    used = set(re.findall(r"\$\{?([A-Z_]+)\}?", unit["Service"]["ExecStart"]))
+    cmds = unit["Service"]["ExecStart"] + unit["Service"]["ExecStartPre"]
+    used = set(re.findall(r"\$\{?([A-Z_]+)\}?", cmds))
     env = (tmp_path / "etc/convoy-relay/companion.env").read_text()
     defined = {ln.split("=", 1)[0] for ln in env.splitlines() if ln and not ln.startswith("#")}
     assert used and used <= defined
-    assert "RELAY_AUTOPILOT" in defined and "RELAY_MAP_HASH" in defined  # preflight reads them
+    assert {"RELAY_MAP_HASH", "RELAY_UAV_ID", "RELAY_PARAMS"} <= used
+    assert "RELAY_AUTOPILOT" in defined  # preflight reads it
 
 
 def test_existing_config_is_kept_unless_forced(tmp_path, capsys):
@@ -131,3 +133,41 @@ def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     )
     complaints = [ln for ln in (res.stdout + res.stderr).splitlines() if unit.name in ln]
     assert res.returncode == 0 and complaints == [], complaints
+
+
+def test_execstart_parses_with_the_real_run_command(tmp_path):
+    """The unit's command line, expanded with the env file as systemd does, is accepted by
+    `relay-companion run`'s own argument parser (catches option names drifting apart)."""
+    import argparse
+    import shlex
+
+    from companion.commands import run_cmd
+
+    assert install(tmp_path) == 0
+    unit = read_unit((tmp_path / "etc/systemd/system/relay-companion.service").read_text())
+    env = dict(
+        ln.split("=", 1)
+        for ln in (tmp_path / "etc/convoy-relay/companion.env").read_text().splitlines()
+        if ln and not ln.startswith("#")
+    )
+    env["RELAY_MAP_HASH"] = "a" * 64
+    env["RELAY_RUN_ARGS"] = "--pair-id uav2 --clock telemetry"
+    words: list[str] = []
+    for w in shlex.split(unit["Service"]["ExecStart"]):
+        m = re.fullmatch(r"\$\{([A-Z_]+)\}", w)
+        if m:
+            words.append(env[m.group(1)])  # ${VAR}: exactly one word
+        elif w.startswith("$"):
+            words.extend(env[w[1:]].split())  # $VAR: split on white space
+        else:
+            words.append(w)
+    assert words[:2] == [BIN, "run"]
+    p = argparse.ArgumentParser()
+    run_cmd.add_arguments(p)
+    args = p.parse_args(words[2:])
+    assert args.params == "/etc/convoy-relay/params.toml"
+    assert args.table == "/etc/convoy-relay/tables/orbit.table"
+    assert args.expected_map_hash == "a" * 64 and args.uav_id == "uav1"
+    assert args.mavlink == "/dev/serial0,921600" and args.log == "-"
+    assert args.zenoh_config == "/etc/convoy-relay/zenoh.json5"
+    assert args.pair_id == "uav2" and args.clock == "telemetry"

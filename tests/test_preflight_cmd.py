@@ -1,6 +1,8 @@
-"""`relay-companion preflight` end to end: real table files, the real NMPC, a real MAVLink
-autopilot over UDP on 127.0.0.1 and a real Zenoh peer. All green on a good setup; each
-check red, with its reason, when its condition is broken."""
+"""`relay-companion preflight` end to end: real table files, the real NMPC, a real Zenoh peer
+and a small stand-in MAVLink autopilot (real pymavlink over UDP on 127.0.0.1) whose answers
+each test sets: every rejection path of every check. The same checks against the SITL
+emulator (good setup, bad table, wrong map hash, wrong kind, GUIDED_TIMEOUT, no Zenoh peer)
+are in test_preflight_emulator.py."""
 
 from __future__ import annotations
 
@@ -62,23 +64,6 @@ def test_all_green_on_a_good_setup(capsys, good_table, zenoh_peer):
     assert {"GUIDED_TIMEOUT", "AIRSPEED_MIN", "AIRSPEED_MAX", "ROLL_LIMIT_DEG"} <= set(ap.requests)
 
 
-def test_bad_table_is_red_with_its_reason(capsys, tmp_path, zenoh_peer):
-    junk = tmp_path / "orbit.table"
-    junk.write_bytes(b"CRORBTBL" + b"\0" * 100)
-    with StandInAutopilot() as ap:
-        rc, v, out = preflight(capsys, table=junk, mavlink=ap.url, connect=zenoh_peer)
-    assert rc == 1 and v == {**ALL_PASS, "table": "FAIL"}, out
-    assert "NOT FIT TO FLY: 1 of 5 checks did not pass (table)" in out
-    assert "orbit.table" in out and ("version" in out or "checksum" in out or "truncated" in out)
-
-
-def test_wrong_map_hash_is_red(capsys, good_table, zenoh_peer):
-    with StandInAutopilot() as ap:
-        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
-                               map_hash="b" * 64)
-    assert rc == 1 and v["table"] == "FAIL" and "built for another map" in out
-
-
 def test_table_for_other_params_is_red(capsys, tmp_path, params, zenoh_peer):
     other = make_table(tmp_path / "o.table", params, params_hash="d" * 64)
     with StandInAutopilot() as ap:
@@ -94,17 +79,9 @@ def test_unchecked_map_hash_is_not_fit(capsys, good_table, zenoh_peer, monkeypat
     assert rc == 1 and v["table"] == "FAIL" and "map hash NOT checked" in out
 
 
-def test_wrong_autopilot_kind_is_red(capsys, good_table, zenoh_peer):
-    with StandInAutopilot("px4", version=(1, 15, 0)) as ap:
-        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
-    assert rc == 1 and v == {**ALL_PASS, "autopilot": "FAIL"}, out
-    assert "expected ArduPilot, but system 1 is PX4" in out and "--autopilot px4" in out
-
-
 @pytest.mark.parametrize(
     ("change", "reason"),
     [
-        ({"GUIDED_TIMEOUT": 30.0}, "GUIDED_TIMEOUT = 30 s must be in [1, 5]"),
         ({"GUIDED_TIMEOUT": 0.5}, "GUIDED_TIMEOUT = 0.5 s must be in [1, 5]"),
         ({"AIRSPEED_MIN": 15.0}, "AIRSPEED_MIN = 15 m/s must be in [5, 12]"),
         ({"AIRSPEED_MAX": 25.0}, "AIRSPEED_MAX = 25 m/s must be in [30, 80]"),
