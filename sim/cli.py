@@ -8,6 +8,7 @@ from companion.cliutil import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("sim.commands.vehicle_cmd", "run emulated vehicles (JSBSim + ArduPlane/PX4 MAVLink emulator)"),
+    "characterise": ("sim.commands.characterise_cmd", "step responses (speed, turn rate, climb) of the emulated UAV"),
 }
 
 
