@@ -32,7 +32,9 @@ def map_json(umap: Any) -> bytes:
             rings.append([[round(x, 1), round(y, 1)] for x, y in poly.exterior.coords])
             rings.extend([[round(x, 1), round(y, 1)] for x, y in r.coords] for r in poly.interiors)
         out.append({"h": round(float(b.height_m), 1), "rings": rings})
+    o = umap.origin
     doc = {"bounds": [float(v) for v in umap.bounds], "max_height_m": float(umap.max_height_m),
+           "origin": None if o is None else [o.lat_deg, o.lon_deg, o.alt_m],
            "map_hash": umap.map_hash, "source": Path(str(umap.source)).name, "buildings": out}
     return json.dumps(doc, separators=(",", ":")).encode("utf-8")
 

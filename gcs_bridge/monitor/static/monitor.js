@@ -277,6 +277,19 @@
     const px = e.clientX - r.left, py = e.clientY - r.top;
     view.ox = px - k * (px - view.ox); view.oy = py - k * (py - view.oy); view.scale *= k; draw();
   }, { passive: false });
+  canvas.addEventListener("mousemove", (e) => {
+    if (!map) return;
+    const r = canvas.getBoundingClientRect();
+    const x = (e.clientX - r.left - view.ox) / view.scale, y = (view.oy - (e.clientY - r.top)) / view.scale;
+    let txt = "x " + x.toFixed(0) + " m, y " + y.toFixed(0) + " m";
+    if (map.origin) {  // spherical local tangent plane: display only, off by about 1 m per km
+      const lat0 = map.origin[0] * Math.PI / 180, R = 6378137.0;
+      const lat = map.origin[0] + (y / R) * 180 / Math.PI;
+      const lon = map.origin[1] + (x / (R * Math.cos(lat0))) * 180 / Math.PI;
+      txt += " \u00b7 " + lat.toFixed(6) + ", " + lon.toFixed(6);
+    }
+    document.getElementById("cursor").textContent = txt;
+  });
   canvas.addEventListener("dblclick", () => { fit(); draw(); });
   window.addEventListener("resize", resize);
 
