@@ -10,8 +10,11 @@ down), rudder +1 yaws left (JSBSim's rudder-pos-rad sign), throttle 0..1.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+import os
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -142,7 +145,8 @@ class Fdm:
             raise FdmError(f"no aircraft {aircraft!r} under {SIM_DIR / 'aircraft'}")
         self.aircraft = aircraft
         self.dt_s = dt_s
-        self._f = jsbsim.FGFDMExec(str(SIM_DIR), None)
+        with _quiet_stdout():  # JSBSim prints a banner on stdout from C++
+            self._f = jsbsim.FGFDMExec(str(SIM_DIR), None)
         self._f.set_debug_level(0)
         self._f.set_engine_path(f"aircraft/{aircraft}/Engines")
         if not self._f.load_model(aircraft):
@@ -370,6 +374,25 @@ class Fdm:
                            f"{st.climb_m_s:.2f} m/s, bank {math.degrees(st.roll_rad):.1f} deg)")
         self.set_controls(ail, elev, rud, thr)
         return Trim(airspeed_m_s, elev, thr, ail, rud, alpha, pitch)
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    try:
+        sys.stdout.flush()
+        fd = os.dup(1)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+            try:
+                yield
+            finally:
+                os.dup2(fd, 1)
+    finally:
+        os.close(fd)
 
 
 def _closed(*_a: object) -> float:
