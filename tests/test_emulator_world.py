@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 import threading
 import time
@@ -49,7 +50,7 @@ def test_world_publishes_sim_clock_on_zenoh() -> None:
     assert got, "no sim clock received"
     assert got == sorted(got)  # monotonic
     assert 0.0 < got[-1] <= t_world + 1e-6
-    steps = [b - a for a, b in zip(got, got[1:])]
+    steps = [b - a for a, b in itertools.pairwise(got)]
     assert min(steps) > 0.0 and max(steps) < 0.2  # published every 50 ms of sim time
 
 
