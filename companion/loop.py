@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
@@ -427,18 +428,24 @@ class Companion:
         tick_s = self.p.companion.tick_s
         next_tick = self.clock.now()
         n = 0
+        last_tick_wall = time.monotonic()
         while not stop.is_set() and (max_ticks is None or n < max_ticks):
             now = self.clock.now()
-            if now >= next_tick:
+            # a clock fed by telemetry stops with the autopilot: tick on wall time then, so
+            # the silence is noticed, reported and nothing more is commanded
+            stalled = time.monotonic() - last_tick_wall > 2.0 * tick_s + 1.0
+            if now >= next_tick or stalled:
+                last_tick_wall = time.monotonic()
                 try:
                     self.tick()
                 except Exception as exc:  # the last line of defence: count, log, carry on
                     self.counters.guidance_errors += 1
                     log.exception("tick failed: %s", exc)
                 n += 1
-                next_tick += tick_s
+                if now >= next_tick:
+                    next_tick += tick_s
                 now = self.clock.now()
-                if now >= next_tick:  # the tick overran its period: skip, do not pile up
+                if now >= next_tick and not stalled:  # overran its period: skip, no pile-up
                     missed = int((now - next_tick) // tick_s) + 1
                     self.counters.missed_ticks += missed
                     next_tick += missed * tick_s

@@ -1,0 +1,125 @@
+"""The companion against the ArduPlane emulator over real UDP: engage in GUIDED with ACKed
+commands, reach the orbit, release on the pilot's mode change, and each failure injected
+with the state it enters and the command it sends asserted."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink import mavutil
+
+from companion.supervisor import State
+from tests._companion_peer import make_table
+from tests._companion_sitl import sitl
+
+mav = mavutil.mavlink
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    # orbit centre 30 m north of the convoy at 80 m; no orbits east of x = 700 (masked)
+    return make_table(tmp_path_factory.mktemp("sitl") / "o.table", x0=-1000, y0=-400,
+                      size_m=3000, masked_x_above=700.0)
+
+
+def convoy_near(s, dx=60.0, v=4.0):
+    st = s.link.state()
+    x0, y0, t0 = st.x_m + dx, st.y_m, s.t
+    return lambda t: (x0 + v * (t - t0), y0)
+
+
+def test_engages_acks_reaches_orbit_and_releases_on_mode_change(params, table):
+    with sitl(params, table) as s:
+        s.convoy = convoy_near(s)
+        assert s.wait(lambda: s.comp.supervisor.state == State.ENGAGED, 10)
+        assert s.wait(lambda: s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_SPEED) is not None, 5)
+        assert s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_SPEED).result == mav.MAV_RESULT_ACCEPTED
+        assert s.wait(lambda: s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE) is not None, 5)
+        assert s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE).result == mav.MAV_RESULT_ACCEPTED
+        # on the orbit within a minute of sim time (the NMPC may settle its turn direction
+        # first), then staying there: mean |r - r_d| over 20 s
+        s.wait(lambda: False, 60.0)
+        assert abs(s.link.state().z_m - 80.0) < 3.0
+        errs = []
+        for _ in range(20):
+            s.wait(lambda: False, 1.0)
+            errs.append(s.orbit_error())
+        assert sum(errs) / len(errs) < 10.0, errs
+        assert s.vehicle.p.g.roll_cd_t > s.t - 1.0  # the emulator took our roll override
+        # the pilot switches to FBWA (5) from the GCS: released at once, nothing more sent
+        s.gcs_set_mode(5)
+        assert s.wait(lambda: s.comp.supervisor.state == State.RELEASED, 5)
+        n = s.comp.counters.commands
+        s.wait(lambda: False, 3.0)
+        assert s.comp.counters.commands == n
+        assert any(L["state"] == "released" and "FBWA" in " ".join(L["reasons"])
+                   for L in s.lines())
+        # and back to GUIDED: engaged again
+        s.gcs_set_mode(15)
+        assert s.wait(lambda: s.comp.supervisor.state in (State.ENGAGED, State.DEGRADED), 5)
+
+
+def test_stale_track_hold_then_hand_back_then_recover(params, table):
+    c = params.companion
+    with sitl(params, table) as s:
+        s.convoy = convoy_near(s)
+        assert s.wait(lambda: s.orbit_error() < 15.0, 60)
+        s.feeding = False
+        assert s.wait(lambda: s.comp.supervisor.state == State.HOLDING, c.track_predict_s + 3)
+        held = s.comp.hold_orbit
+        assert s.wait(lambda: s.comp.supervisor.state == State.HANDED_BACK, c.track_hold_s + 3)
+        # the hand-back: DO_REPOSITION at the held orbit centre, accepted, loitering there
+        assert s.wait(lambda: s.link.ack(mav.MAV_CMD_DO_REPOSITION) is not None, 3)
+        assert s.link.ack(mav.MAV_CMD_DO_REPOSITION).result == mav.MAV_RESULT_ACCEPTED
+        lt = s.vehicle.loiter
+        n, e = s.vehicle.ne_of_latlon(*_latlon(held))
+        assert math.hypot(lt.north_m - n, lt.east_m - e) < 2.0
+        assert lt.ccw and lt.radius_m == pytest.approx(held.radius_m - 16.0)
+        assert s.vehicle.p.mode_name(s.vehicle.mode) == "GUIDED"
+        n_cmd = s.comp.counters.commands
+        s.wait(lambda: False, 3.0)
+        assert s.comp.counters.commands == n_cmd  # handed back: silent
+        s.feeding = True
+        assert s.wait(lambda: s.comp.supervisor.state in (State.ENGAGED, State.DEGRADED), 5)
+        assert s.wait(lambda: s.comp.counters.commands > n_cmd, 3)
+
+
+def _latlon(orbit):
+    from tests._companion_sitl import ORIGIN_SITL
+
+    lat, lon, _ = ORIGIN_SITL.to_geodetic((orbit.centre_x_m, orbit.centre_y_m, 0.0))
+    return float(lat), float(lon)
+
+
+def test_outside_table_holds_last_valid_orbit_and_link_silence_stops(params, table):
+    with sitl(params, table, guidance="lvfg") as s:
+        st = s.link.state()
+        x0, t0 = 690.0, s.t  # the convoy drives east into the masked cells (x > 700)
+        s.convoy = lambda t: (x0 + 4.0 * (t - t0), st.y_m)
+        assert s.wait(lambda: "outside_table" in s.comp.supervisor.reasons, 10)
+        held = s.comp.last_orbit
+        assert held.centre_x_m <= 700.0 + 20.0
+        n = s.comp.counters.commands
+        assert s.wait(lambda: s.comp.counters.commands > n + 3, 5)  # still commanding
+        assert s.comp.last_orbit == held
+        # MAVLink silence: the world stops; the companion stops commanding, never crashes
+        s.world.stop()
+        assert _wall_wait(lambda: s.comp.supervisor.state == State.LINK_LOST, 8.0)
+        n = s.comp.counters.commands
+        _wall_wait(lambda: False, 1.0)
+        assert s.comp.counters.commands == n
+        s.world.start()
+        assert _wall_wait(lambda: s.comp.supervisor.state != State.LINK_LOST, 10.0)
+
+
+def _wall_wait(pred, wall_s):
+    import time
+
+    end = time.monotonic() + wall_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return bool(pred())
