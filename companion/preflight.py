@@ -87,7 +87,6 @@ class SampleProblem:
     state: VehicleState
     convoy_xy_m: np.ndarray  # (2,) at t = 0
     convoy_v_m_s: np.ndarray  # (2,)
-    orbit_xyz_m: tuple[float, float, float]  # the orbit at t = 0 (for the pair UAV)
 
 
 def sample_problem(params: Params, table: Any | None) -> tuple[SampleProblem, Callable[[np.ndarray], OrbitLookup]]:
@@ -120,19 +119,17 @@ def sample_problem(params: Params, table: Any | None) -> tuple[SampleProblem, Ca
     # Start well off the orbit, 20 m low and flying away from it, so the solver has work.
     state = VehicleState(stamp_s=0.0, x_m=float(c[0]) + 3 * r, y_m=float(c[1]), z_m=h - 20.0,
                          chi_rad=0.0, gamma_rad=0.0, airspeed_m_s=params.uav.v0_m_s)
-    return SampleProblem(state, np.asarray(convoy, dtype=float), np.array([2.0, 0.0]),
-                         (float(c[0]), float(c[1]), h)), lookup
+    return SampleProblem(state, np.asarray(convoy, dtype=float), np.array([2.0, 0.0])), lookup
 
 
-def pair_plan_at(prob: SampleProblem, params: Params, t_s: float, horizon: int) -> Any:
-    """The pair UAV on the far side of the orbit, flying it counter-clockwise (its plan)."""
+def mirrored_pair(plan: Any, centres_xy_m: np.ndarray) -> Any:
+    """The pair UAV as the paper's symmetric partner: our last plan reflected through the
+    orbit centre of each stage (exactly the desired separation of pi), as its published plan."""
     from companion.guidance import PairPlan
 
-    cx, cy, h = prob.orbit_xyz_m
-    r, v, ts = params.orbit.r_d_m, params.uav.v0_m_s, params.nmpc.ts_s
-    ang = math.pi + (v / r) * (t_s + ts * np.arange(horizon + 1))
-    xyz = np.column_stack([cx + r * np.cos(ang), cy + r * np.sin(ang), np.full(ang.size, h)])
-    return PairPlan(stamp_s=t_s, ts_s=ts, xyz_m=xyz)
+    xyz = np.array(plan.positions(), dtype=float)
+    xyz[:, :2] = 2.0 * np.asarray(centres_xy_m, dtype=float) - xyz[:, :2]
+    return PairPlan(stamp_s=plan.stamp_s, ts_s=plan.ts_s, xyz_m=xyz)
 
 
 def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
@@ -153,6 +150,7 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
     prob, lookup = sample_problem(params, table)
     ts, n = nmpc.ts_s, nmpc.horizon
     state = prob.state
+    pair = None
     tick_s_list: list[float] = []
     statuses: dict[str, int] = {}
     for k in range(ticks):
@@ -160,9 +158,11 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
         t_start = timer()
         stages = t + ts * np.arange(n + 1)
         xy = prob.convoy_xy_m + np.outer(stages, prob.convoy_v_m_s)
-        out = nmpc.step(GuidanceInput(state=state, orbits=lookup(xy), radius_m=params.orbit.r_d_m,
-                                      pair=pair_plan_at(prob, params, t, n)))
+        orbits = lookup(xy)
+        out = nmpc.step(GuidanceInput(state=state, orbits=orbits, radius_m=params.orbit.r_d_m,
+                                      pair=pair))
         tick_s_list.append(timer() - t_start)
+        pair = mirrored_pair(out.plan, orbits.centre_xy_m)
         statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
         state = vehicle_state(out.plan.states[1], t + ts)
     budget = params.companion.tick_s
