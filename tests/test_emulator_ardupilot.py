@@ -307,3 +307,58 @@ def test_air_start_at_its_spot_and_heading() -> None:
         assert link.mode() == GUIDED
         assert link.last("HEARTBEAT").base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
         link.close()
+
+
+def test_attitude_target_thrust_and_full_quaternion(air: Link) -> None:
+    air.long(mav.MAV_CMD_GUIDED_CHANGE_HEADING, 0, air.cog_deg(), 5)
+    air.pump(2.0)
+    # roll + thrust (type_mask 134: attitude ignored, roll taken from q, thrust used)
+    for _ in range(15):
+        air.attitude(20.0, type_mask=134, thrust=0.9)
+        air.pump(0.2)
+    assert abs(air.last("VFR_HUD").throttle - 90) <= 1  # thrust is throttle, TECS bypassed
+    assert abs(air.roll_deg() - 20.0) < 3.0
+    # type_mask 0: roll, pitch (and yaw -> rudder) all from q
+    for _ in range(15):
+        air.attitude(-15.0, pitch_deg=8.0, type_mask=0, thrust=0.7)
+        air.pump(0.2)
+    att = air.last("ATTITUDE")
+    assert abs(math.degrees(att.roll) + 15.0) < 3.0
+    assert abs(math.degrees(att.pitch) - 8.0) < 2.5
+
+
+def test_position_target_takes_only_the_altitude(air: Link) -> None:
+    h0 = air.rel_alt_m()
+    v = air.w.vehicles[0].vehicle
+    lat, lon = v.latlon_of(2000.0, 2000.0)
+    mask = 0b110111111000  # position only
+    air.mav.set_position_target_global_int_send(0, air.sysid, 1,
+                                                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
+                                                int(lat * 1e7), int(lon * 1e7), h0 + 25.0,
+                                                0, 0, 0, 0, 0, 0, 0, 0)
+    air.pump(15.0)
+    assert abs(air.rel_alt_m() - (h0 + 25.0)) < 2.5
+    g = air.last("GLOBAL_POSITION_INT")
+    n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+    assert math.hypot(n, e) < 250.0  # still loitering near its entry point, not flying off
+
+
+def test_reposition_radius_and_direction(air: Link) -> None:
+    v = air.w.vehicles[0].vehicle
+    lat, lon = v.latlon_of(0.0, 0.0)
+    assert air.int_(mav.MAV_CMD_DO_REPOSITION, -1, 1, 120, -1, int(lat * 1e7), int(lon * 1e7),
+                    100.0) == A
+    air.pump(40.0)
+    d, turn = [], []
+    prev = None
+    for _ in range(60):
+        air.pump(0.5)
+        g = air.last("GLOBAL_POSITION_INT")
+        n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+        d.append(math.hypot(n, e))
+        c = air.cog_deg()
+        if prev is not None:
+            turn.append(angle_diff_deg(c, prev))
+        prev = c
+    assert 105.0 < sum(d) / len(d) < 140.0
+    assert sum(turn) < -100.0  # param4 < 0: counter-clockwise
