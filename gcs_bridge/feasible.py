@@ -39,9 +39,10 @@ def n_sections(azimuth_step_deg: float) -> int:
 
 
 def index_args(umap: UrbanMap) -> tuple:  # type: ignore[type-arg]
+    """The edge index as kernel arguments (cell-ordered wall arrays, then the grid)."""
     ix = umap.index
-    return (ix.x0, ix.y0, ix.x1, ix.y1, ix.height_m, ix.gx0, ix.gy0, ix.cell_m, ix.nx, ix.ny,
-            ix.cell_start, ix.cell_edges)
+    return (ix.cx0, ix.cy0, ix.cx1, ix.cy1, ix.cheight_m, ix.gx0, ix.gy0, ix.cell_m, ix.nx,
+            ix.ny, ix.cell_start, ix.cell_edges)
 
 
 def run_threaded(kernel: Any, args: tuple[Any, ...], workers: int) -> Any:

@@ -89,59 +89,100 @@ def tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart,
             if nxd * nxd + nyd * nyd > r * r:
                 continue
             for j in range(cstart[k], cstart[k + 1]):
-                e = cedges[j]
-                if eh[e] > best and _seg_dist(cx, cy, x0[e], y0[e], x1[e], y1[e]) <= r:
+                e = j  # cell-ordered wall arrays
+                if eh[e] <= best:
+                    break  # tallest first
+                if _seg_dist(cx, cy, x0[e], y0[e], x1[e], y1[e]) <= r:
                     best = eh[e]
     return best
 
 
-@njit(cache=True)
-def _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by):
-    """Sections an edge (interior on its left, convoy on its right) touches, with distances.
+@njit(cache=True, inline="always")
+def fast_atan2(y: float, x: float) -> float:
+    """atan2 to about 1e-5 rad (a minimax polynomial), several times cheaper than libm's."""
+    ax, ay = abs(x), abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.0
+    a = min(ax, ay) / mx
+    s = a * a
+    r = ((-0.0464964749 * s + 0.15931422) * s - 0.327622764) * s * a + a
+    if ay > ax:
+        r = 1.5707963267948966 - r
+    if x < 0.0:
+        r = math.pi - r
+    if y < 0.0:
+        r = -r
+    return r
 
-    Returns (k_first, count, dists) where section ``(k_first + i) % n`` sees the wall at
-    ``dists[i]`` (inf where the ray misses it)."""
+
+@njit(cache=True, inline="always")
+def _wall_dists(buf, cx, cy, n, mode, ax, ay, bx, by, cosv, sinv, ux, uy):
+    """Distances at which the sections see a front-facing wall a -> b (convoy on its right).
+
+    Writes ``buf[i]`` for section ``(k0 + i) % n`` and returns ``(k0, count)``; inf where a
+    ray misses. Trig-free apart from three cheap atan2: along a section azimuth ``t`` the
+    wall is at ``dperp / (u(t) . normal)``."""
     d = _TWO_PI / n
-    # from the convoy, a front-facing wall runs clockwise from a to b: angles b -> a increase
-    tb = math.atan2(by - cy, bx - cx)
-    ta = math.atan2(ay - cy, ax - cx)
+    tb = fast_atan2(by - cy, bx - cx)
+    ta = fast_atan2(ay - cy, ax - cx)
     span = (ta - tb) % _TWO_PI
     ex, ey = bx - ax, by - ay
     el = math.sqrt(ex * ex + ey * ey)
-    # perpendicular distance and the foot's angle (the foot direction is the wall's
-    # outward normal (ey, -ex) reversed, i.e. from the convoy towards the wall)
-    nxv, nyv = -ey / el, ex / el
+    nxv, nyv = -ey / el, ex / el  # unit normal from the convoy towards the wall
     dperp = (ax - cx) * nxv + (ay - cy) * nyv
-    tf = tb + _wrap(math.atan2(nyv, nxv) - tb)
     lo, hi = tb, tb + span
     if mode == MODE_RAY:
         k0 = int(math.ceil(lo / d))
         k1 = int(math.floor(hi / d))
-    else:
-        k0 = int(math.floor(lo / d + 0.5))
-        k1 = int(math.floor(hi / d + 0.5))
-    cnt = max(k1 - k0 + 1, 0)
-    out = np.empty(cnt)
+        cnt = min(max(k1 - k0 + 1, 0), buf.shape[0])
+        for i in range(cnt):
+            kk = (k0 + i) % n
+            c = ux[kk] * nxv + uy[kk] * nyv
+            buf[i] = dperp / c if c > 1e-12 else np.inf
+        return k0, cnt
+    tf = tb + _wrap(fast_atan2(nyv, nxv) - tb)
+    da = math.sqrt((ax - cx) ** 2 + (ay - cy) ** 2)
+    db = math.sqrt((bx - cx) ** 2 + (by - cy) ** 2)
+    k0 = int(math.floor(lo / d + 0.5))
+    k1 = int(math.floor(hi / d + 0.5))
+    cnt = min(max(k1 - k0 + 1, 0), buf.shape[0])
     for i in range(cnt):
         k = k0 + i
-        if mode == MODE_RAY:
-            th = k * d
+        kk = k % n
+        slo = (k - 0.5) * d
+        shi = (k + 0.5) * d
+        # nearest point of the wall inside the sector: the foot of the perpendicular if
+        # it is inside, else the end (of the sector or of the wall) nearer to the foot
+        if tf < slo or tf < lo:
+            if lo >= slo:
+                a = db
+            else:
+                c = cosv[2 * kk] * nxv + sinv[2 * kk] * nyv
+                a = dperp / c if c > 1e-12 else np.inf
+        elif tf > shi or tf > hi:
+            if hi <= shi:
+                a = da
+            else:
+                c = cosv[2 * kk + 1] * nxv + sinv[2 * kk + 1] * nyv
+                a = dperp / c if c > 1e-12 else np.inf
         else:
-            slo = max(lo, (k - 0.5) * d)
-            shi = min(hi, (k + 0.5) * d)
-            th = min(max(tf, slo), shi)
-        cs = math.cos(th - tf)
-        out[i] = dperp / cs if cs > 1e-12 else np.inf
-    return k0, cnt, out
+            a = dperp
+        buf[i] = a
+    return k0, cnt
 
 
 @njit(cache=True)
-def horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
+def horizon_slopes(cx, cy, za, r, n, mode, tau, tables, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart,
+                   cedges, chmax):
     """Per-section horizon slope M_k = max (h - za) / a over walls within range.
 
-    Walls with slope below ``tau`` everywhere are skipped (they cannot bind above the
-    heights the caller scans)."""
+    ``x0 .. eh`` are the cell-ordered wall arrays (tallest first in each cell). Walls with
+    slope below ``tau`` are skipped (they cannot bind above the heights the caller scans),
+    and since a cell lists its walls tallest first, the rest of a cell is skipped at once."""
     m = np.zeros(n)
+    buf = np.empty(n // 2 + 3)
+    cosv, sinv, ux, uy = tables
     ix0, ix1 = _cell_range(cx, r, gx0, cs, nx)
     iy0, iy1 = _cell_range(cy, r, gy0, cs, ny)
     for iy in range(iy0, iy1 + 1):
@@ -155,34 +196,36 @@ def horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs
             nxd = max(xlo - cx, 0.0, cx - xlo - cs)
             nyd = max(ylo - cy, 0.0, cy - ylo - cs)
             dc = math.sqrt(nxd * nxd + nyd * nyd)
-            if dc > r or hc <= tau * dc:
+            if dc > r:
                 continue
+            floor_h = max(tau * dc, 0.0)
             for j in range(cstart[k], cstart[k + 1]):
-                e = cedges[j]
-                he = eh[e] - za
-                if he <= 0.0:
-                    continue
-                ax, ay, bx, by = x0[e], y0[e], x1[e], y1[e]
+                he = eh[j] - za
+                if he <= floor_h:
+                    break  # tallest first: nothing lower in this cell can bind
+                ax, ay, bx, by = x0[j], y0[j], x1[j], y1[j]
                 # front-facing only: convoy on the right of a -> b
                 if (bx - ax) * (cy - ay) - (by - ay) * (cx - ax) >= 0.0:
                     continue
                 dmin = _seg_dist(cx, cy, ax, ay, bx, by)
                 if dmin > r or he <= tau * dmin:
                     continue
-                k0, cnt, dist = _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by)
+                k0, cnt = _wall_dists(buf, cx, cy, n, mode, ax, ay, bx, by, cosv, sinv, ux, uy)
                 for i in range(cnt):
-                    a = dist[i]
+                    a = buf[i]
                     if a <= r:
-                        s = he / max(a, 1e-9)
+                        sl = he / max(a, 1e-9)
                         kk = (k0 + i) % n
-                        if s > m[kk]:
-                            m[kk] = s
+                        if sl > m[kk]:
+                            m[kk] = sl
     return m
 
 
 @njit(cache=True)
 def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
     """All (section, distance, height) wall hits within range, for a full FeasibleArea."""
+    cosv, sinv, ux, uy = section_tables(n)
+    buf = np.empty(n // 2 + 3)
     cap = 4096
     ks = np.empty(cap, dtype=np.int64)
     aa = np.empty(cap)
@@ -194,7 +237,7 @@ def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, n
         for ix in range(ix0, ix1 + 1):
             k = iy * nx + ix
             for j in range(cstart[k], cstart[k + 1]):
-                e = cedges[j]
+                e = j  # cell-ordered wall arrays
                 if eh[e] <= za:
                     continue
                 ax, ay, bx, by = x0[e], y0[e], x1[e], y1[e]
@@ -202,9 +245,9 @@ def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, n
                     continue
                 if _seg_dist(cx, cy, ax, ay, bx, by) > r:
                     continue
-                k0, cnt, dist = _edge_sections(cx, cy, za, n, mode, ax, ay, bx, by)
+                k0, cnt = _wall_dists(buf, cx, cy, n, mode, ax, ay, bx, by, cosv, sinv, ux, uy)
                 for i in range(cnt):
-                    if dist[i] <= r:
+                    if buf[i] <= r:
                         if cntt == cap:
                             cap *= 2
                             ks2 = np.empty(cap, dtype=np.int64)
@@ -215,7 +258,7 @@ def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, n
                             hh2[:cntt] = hh[:cntt]
                             ks, aa, hh = ks2, aa2, hh2
                         ks[cntt] = (k0 + i) % n
-                        aa[cntt] = max(dist[i], 1e-9)
+                        aa[cntt] = max(buf[i], 1e-9)
                         hh[cntt] = eh[e]
                         cntt += 1
     return ks[:cntt], aa[:cntt], hh[:cntt]
@@ -400,7 +443,8 @@ def _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, 
         code[i] = TOO_TALL
         return
     tau = (h0 - za) / math.sqrt(r * r - (h0 - za) ** 2)
-    m = horizon_slopes(cx, cy, za, r, n, mode, tau, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
+    m = horizon_slopes(cx, cy, za, r, n, mode, tau, tables, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart,
+                       cedges, chmax)
     ok, px, py, h = orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv, ux, uy)
     if ok:
         out[i, 0] = px
@@ -462,7 +506,7 @@ def _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, c
                 continue
             k = iy * nx + ix
             for j in range(cstart[k], cstart[k + 1]):
-                e = cedges[j]
+                e = j  # cell-ordered wall arrays
                 ex, ey = x1[e] - x0[e], y1[e] - y0[e]
                 den = dx * ey - dy * ex
                 if abs(den) < 1e-15:

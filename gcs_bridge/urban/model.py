@@ -44,7 +44,8 @@ class EdgeIndex:
     wall's building height, ``building`` its building index. ``cell_start``/``cell_edges``:
     the walls whose bounding box touches cell (ix, iy) are
     ``cell_edges[cell_start[k]:cell_start[k+1]]`` with ``k = iy * nx + ix``; ``cell_hmax``
-    is the tallest wall per cell. The grid starts at (``gx0``, ``gy0``).
+    is the tallest wall per cell. The grid starts at (``gx0``, ``gy0``). ``cx0 .. cheight_m``
+    repeat the wall arrays in ``cell_edges`` order (contiguous per cell, tallest first).
     """
 
     x0: FloatArray
@@ -61,6 +62,11 @@ class EdgeIndex:
     cell_start: IntArray
     cell_edges: IntArray
     cell_hmax: FloatArray
+    cx0: FloatArray
+    cy0: FloatArray
+    cx1: FloatArray
+    cy1: FloatArray
+    cheight_m: FloatArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,14 +197,15 @@ def _build_index(buildings: tuple[Building, ...], bounds: tuple[float, float, fl
                     items.append(e)
     cells_a = np.asarray(cells, dtype=np.int64)
     items_a = np.asarray(items, dtype=np.int64)
-    order = np.argsort(cells_a, kind="stable")
+    order = np.lexsort((-h[items_a], cells_a))  # by cell, tallest wall first
     cells_a, items_a = cells_a[order], items_a[order]
     counts = np.bincount(cells_a, minlength=nx * ny)
     start = np.zeros(nx * ny + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
     hmax = np.zeros(nx * ny)
     np.maximum.at(hmax, cells_a, h[items_a])
-    return EdgeIndex(x0, y0, x1, y1, h, bi, gx0, gy0, cs, nx, ny, start, items_a, hmax)
+    return EdgeIndex(x0, y0, x1, y1, h, bi, gx0, gy0, cs, nx, ny, start, items_a, hmax,
+                     x0[items_a], y0[items_a], x1[items_a], y1[items_a], h[items_a])
 
 
 def _seg_hits_box(ax: float, ay: float, bx: float, by: float, x0: float, y0: float, cs: float) -> bool:
