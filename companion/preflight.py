@@ -159,11 +159,19 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
         stages = t + ts * np.arange(n + 1)
         xy = prob.convoy_xy_m + np.outer(stages, prob.convoy_v_m_s)
         orbits = lookup(xy)
-        out = nmpc.step(GuidanceInput(state=state, orbits=orbits, radius_m=params.orbit.r_d_m,
-                                      pair=pair))
+        try:
+            out = nmpc.step(GuidanceInput(state=state, orbits=orbits,
+                                          radius_m=params.orbit.r_d_m, pair=pair))
+        except Exception as exc:  # the service's loop would have to survive this: report it
+            return _fail("solver", f"{nmpc.solver_name} ({nmpc.backend}) built in {build_s:.1f} s, "
+                         f"but tick {k + 1} of the sample problem raised", f"{type(exc).__name__}: "
+                         f"{str(exc).strip().splitlines()[-1][-200:]}", build_s=build_s)
         tick_s_list.append(timer() - t_start)
-        pair = mirrored_pair(out.plan, orbits.centre_xy_m)
         statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
+        if not np.all(np.isfinite(out.plan.states)):
+            return _fail("solver", f"tick {k + 1} of the sample problem returned a non-finite plan "
+                         f"({out.status.value}: {out.detail})", build_s=build_s)
+        pair = mirrored_pair(out.plan, orbits.centre_xy_m)
         state = vehicle_state(out.plan.states[1], t + ts)
     budget = params.companion.tick_s
     worst, med = max(tick_s_list), statistics.median(tick_s_list)

@@ -186,3 +186,40 @@ def test_defaults_come_from_the_service_env_file(capsys, good_table, zenoh_peer,
             monkeypatch.setenv(k, val)
         rc = main(["preflight", "--connect", zenoh_peer, "--solver-ticks", "2"])
     assert rc == 0, capsys.readouterr().out
+
+
+def test_solver_that_raises_or_returns_garbage_is_red_not_a_crash(params, monkeypatch):
+    """The service's loop must survive these; preflight reports them with the reason."""
+    import dataclasses
+
+    import numpy as np
+
+    from companion import nmpc as nmpc_mod
+    from companion.preflight import check_solver
+
+    real_step = nmpc_mod.Nmpc.step
+
+    def raising(self, inp):
+        raise RuntimeError("Error in Function::call\n... Evaluation failed")
+
+    monkeypatch.setattr(nmpc_mod.Nmpc, "step", raising)
+    c = check_solver(params, None, ticks=3)
+    assert c.verdict == "FAIL" and "tick 1 of the sample problem raised" in c.detail
+    assert c.problems == ("RuntimeError: ... Evaluation failed",)
+
+    def garbage(self, inp):
+        out = real_step(self, inp)
+        states = np.array(out.plan.states)
+        states[2, 0] = np.nan
+        return dataclasses.replace(out, plan=dataclasses.replace(out.plan, states=states))
+
+    monkeypatch.setattr(nmpc_mod.Nmpc, "step", garbage)
+    c = check_solver(params, None, ticks=3)
+    assert c.verdict == "FAIL" and "non-finite plan" in c.detail
+
+    def unbuildable(self, *a, **k):
+        raise RuntimeError("compiling the NMPC failed: no space left on device")
+
+    monkeypatch.setattr(nmpc_mod.Nmpc, "__init__", unbuildable)
+    c = check_solver(params, None, ticks=3)
+    assert c.verdict == "FAIL" and "could not be built" in c.detail and "no space left" in c.detail

@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
         with open_session(opts) as session, serve_table(session, mission, args.table, args.name) as srv:
             m = srv.manifest
             print(f"serving {args.table} on {srv.key}: {m.size_bytes} bytes in {m.n_chunks} "
-                  f"chunks, sha256 {m.sha256[:16]}..., map {m.map_hash[:12]}, params "
-                  f"{m.params_hash[:12]}", flush=True)
+                  f"chunks, sha256 {m.sha256[:16]}..., params {m.params_hash[:12]}\n"
+                  f"  map hash (RELAY_MAP_HASH on the boards): {m.map_hash}", flush=True)
             stop = threading.Event()
             t_end = None if args.for_s is None else time.monotonic() + args.for_s
             while not stop.wait(1.0 if t_end is None else max(0.0, min(1.0, t_end - time.monotonic()))):
