@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
+import threading
 import time
 
 from companion.zenoh_session import ZenohConfigError, add_zenoh_arguments, options_from_args
@@ -85,8 +87,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
+def _sigterm(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt  # leave through the with-block: sockets and Zenoh closed
+
+
 def run(args: argparse.Namespace) -> int:
     from sim.world import World
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _sigterm)
 
     if args.count < 1 or args.count > 20:
         print("relay-sim vehicle: --count must be 1..20", file=sys.stderr)
@@ -111,8 +120,10 @@ def run(args: argparse.Namespace) -> int:
         pace = "as fast as possible" if args.speedup is None else f"{args.speedup:g}x real time"
         for sv in world.vehicles:
             c = sv.vehicle.cfg
-            print(f"vehicle sysid {sv.sysid} ({c.personality}): udpin 127.0.0.1:{sv.udp_port}"
-                  f"  tcp 127.0.0.1:{sv.tcp_port}  boot delay {c.boot_delay_s:g} s", flush=True)
+            udp = f"udpin 127.0.0.1:{sv.udp_port}" if sv.udp_port else "no UDP"
+            tcp = f"tcp 127.0.0.1:{sv.tcp_port}" if sv.tcp_port else "no TCP"
+            print(f"vehicle sysid {sv.sysid} ({c.personality}): {udp}  {tcp}  boot delay "
+                  f"{c.boot_delay_s:g} s", flush=True)
         print(f"world running {pace}; Ctrl-C to stop", flush=True)
         wall0 = time.monotonic()
         next_report = 10.0
