@@ -9,6 +9,8 @@ from companion.cliutil import dispatch
 COMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("sim.commands.vehicle_cmd", "run emulated vehicles (JSBSim + ArduPlane/PX4 MAVLink emulator)"),
     "characterise": ("sim.commands.characterise_cmd", "step responses (speed, turn rate, climb) of the emulated UAV"),
+    "mission": ("sim.commands.mission_cmd", "fly a case in SITL as separate processes and write its report"),
+    "demo": ("sim.commands.demo_cmd", "make demo: build/reuse the table, fly Case 1 in SITL, report"),
 }
 
 

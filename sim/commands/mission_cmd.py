@@ -1,0 +1,209 @@
+"""``relay-sim mission``: fly a case in SITL, every part a separate process, and report it.
+
+Examples::
+
+    relay-sim mission case1                          # NMPC, ArduPlane personality, 4x real time
+    relay-sim mission case2 --guidance lvfg --personality px4 --wind 5,270,light
+    relay-sim mission case1 --realtime --duration 30 --out build/missions/try
+    relay-sim mission all                            # 3 cases x {LVFG, NMPC}: Table II vs paper
+
+The orbit table is the cached one for the default map (built on first use; ``--table`` to
+give another). Each run writes a report folder (metrics.json, report.md, plots/, logs/,
+tlogs/); ``all`` also writes ``table2.md`` beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+CASES = ("case1", "case2", "case3")
+
+
+def _speedup(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        k = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speedup {text!r}: a number or 'max'") from None
+    if not (math.isfinite(k) and 0.1 <= k <= 100.0):
+        raise argparse.ArgumentTypeError(f"--speedup {text!r} must be in 0.1..100 or 'max'")
+    return k
+
+
+def _wind(text: str) -> str:
+    from sim.fdm import Wind
+
+    try:
+        Wind.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _xyz(text: str) -> tuple[float, float, float]:
+    try:
+        v = [float(s) for s in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--gcs {text!r}: X,Y[,Z] metres") from None
+    if len(v) not in (2, 3) or not all(math.isfinite(a) for a in v):
+        raise argparse.ArgumentTypeError(f"--gcs {text!r}: X,Y[,Z] metres")
+    return (v[0], v[1], v[2] if len(v) == 3 else 10.0)
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
+    return v
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--personality", choices=["ardupilot", "px4"], default="ardupilot",
+                   help="autopilot the emulated UAVs behave as (default ardupilot)")
+    p.add_argument("--wind", type=_wind, default=None,
+                   help="SPEED[,FROM_DEG[,none|light|moderate|severe]], e.g. 5,270,light")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--realtime", action="store_true", help="fly at 1x real time")
+    pace.add_argument("--speedup", type=_speedup, default=4.0,
+                      help="K x real time once running, or 'max' (default 4)")
+    p.add_argument("--duration", type=_positive, default=None,
+                   help="mission seconds to fly (default: the whole route)")
+    p.add_argument("--params", default=None, help="TOML parameters (default params/default.toml)")
+    p.add_argument("--table", default=None,
+                   help="orbit table (default: build/tables cache for the default map)")
+    p.add_argument("--gcs", type=_xyz, default=(20.0, 30.0, 10.0), metavar="X,Y[,Z]",
+                   help="GCS antenna in local metres (relay point, monitor; default 20,30,10)")
+    p.add_argument("--no-relay", action="store_true", help="no intermediate relay UAV")
+    p.add_argument("--no-monitor", action="store_true", help="do not serve the operator monitor")
+    p.add_argument("--monitor-port", type=int, default=0, help="monitor HTTP port (0: free)")
+    p.add_argument("--no-plots", action="store_true", help="skip the plots in the report")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("case", help="case1, case2, case3, a route file (CSV/GeoJSON), or 'all'")
+    p.add_argument("--guidance", choices=["nmpc", "lvfg"], default="nmpc")
+    p.add_argument("--out", default=None,
+                   help="report folder (default build/missions/CASE-GUIDANCE-PERSONALITY; "
+                        "for 'all' the parent of one folder per run)")
+    add_common(p)
+
+
+def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
+                table: Path, params_path: Path) -> Any:
+    from sim.mission import MissionConfig
+
+    if not 0 <= args.monitor_port <= 65535:
+        raise ValueError(f"--monitor-port {args.monitor_port} not in 0..65535")
+    return MissionConfig(
+        case=case, guidance=guidance, personality=args.personality, table_path=table,
+        out_dir=out, params_path=params_path, wind=args.wind,
+        speedup=1.0 if args.realtime else args.speedup, duration_s=args.duration,
+        gcs_xyz=args.gcs, relay=not args.no_relay, monitor=not args.no_monitor,
+        monitor_port=args.monitor_port, progress=not args.quiet)
+
+
+def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
+    """(params path, table path), building the cached table if needed."""
+    from companion.params import ParamsError, default_params_path, load_params
+    from sim.mission_table import ensure_table, table_ok
+
+    params_path = Path(args.params) if args.params else default_params_path()
+    try:
+        load_params(params_path)
+    except ParamsError as exc:
+        raise ValueError(str(exc)) from None
+    if args.table:
+        table = Path(args.table)
+        why = table_ok(table, params_path)
+        if why is not None:
+            raise ValueError(f"--table {table}: {why}")
+        return params_path, table
+    return params_path, ensure_table(params_path, progress=not args.quiet)
+
+
+def fly_one(cfg: Any, plots: bool) -> dict[str, Any]:
+    from sim.mission import run_mission
+    from sim.report import write_report
+
+    run = run_mission(cfg)
+    t = time.monotonic()
+    doc = write_report(run, plots=plots)
+    doc["run"]["report_s"] = time.monotonic() - t
+    return doc
+
+
+def print_metrics(doc: dict[str, Any]) -> None:
+    from sim.report import markdown
+
+    print()
+    print(markdown(doc).split("## Companions")[0].rstrip())
+    print()
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim.mission_procs import MissionError
+
+    try:
+        params_path, table = resolve_inputs(args)
+        if args.case == "all":
+            return _all(args, params_path, table)
+        out = Path(args.out or f"build/missions/{Path(args.case).stem}-{args.guidance}-"
+                                f"{args.personality}")
+        cfg = config_from(args, args.case, args.guidance, out, table, params_path)
+        doc = fly_one(cfg, plots=not args.no_plots)
+    except (MissionError, ValueError, OSError) as exc:
+        print(f"relay-sim mission: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("relay-sim mission: interrupted; every process stopped, logs kept",
+              file=sys.stderr)
+        return 130
+    print_metrics(doc)
+    print(f"report: {out}/report.md (metrics.json, plots/, logs/, tlogs/)")
+    return 0
+
+
+def _all(args: argparse.Namespace, params_path: Path, table: Path) -> int:
+    from sim.report import table2_side_by_side
+
+    root = Path(args.out or f"build/missions/all-{args.personality}")
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    failed = []
+    t0 = time.monotonic()
+    for case in CASES:
+        for guidance in ("lvfg", "nmpc"):
+            out = root / f"{case}-{guidance}"
+            print(f"=== {case} {guidance.upper()} ({args.personality}) -> {out}", flush=True)
+            cfg = config_from(args, case, guidance, out, table, params_path)
+            try:
+                doc = fly_one(cfg, plots=not args.no_plots)
+            except Exception as exc:  # one failed run must not lose the others
+                print(f"relay-sim mission: {case} {guidance} failed: {exc}", file=sys.stderr)
+                failed.append(f"{case}-{guidance}")
+                continue
+            rows[(case, guidance)] = doc["metrics"]
+            print_metrics(doc)
+    text = (f"SITL Table II ({args.personality}, JSBSim + autopilot emulator, separate "
+            f"processes); this project's figure first, the paper's in brackets\n\n"
+            + table2_side_by_side(rows))
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "table2.md").write_text(text)
+    (root / "table2.json").write_text(json.dumps(
+        {f"{c}-{g}": v for (c, g), v in rows.items()}, indent=2, default=str) + "\n")
+    print(text)
+    print(f"all runs in {time.monotonic() - t0:.0f} s wall; {root}/table2.md")
+    if failed:
+        print(f"relay-sim mission all: failed runs: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,249 @@
+"""The report of one SITL mission: Table II metrics (JSON + Markdown), Fig. 8-style plots,
+and the logs and .tlog files, all in one folder.
+
+The SITL run is turned into the kinematic backend's :class:`sim.kinematic.SimResult` (ground
+truth from the simulator world sampled every Ts of mission time, the commands each companion
+had in force at that time, the desired orbit at the true convoy position), so that the same
+metrics (:mod:`sim.metrics`) and plots (:mod:`sim.plots`) serve both backends.
+
+Layout of ``OUT/``::
+
+    metrics.json     Table II figures of this run + run facts (wall time, sim rate, counters)
+    report.md        the same for people, with the paper's figures beside them
+    plots/           Fig. 8-style figures (top view, orbit distance, height, phase, comm.)
+    logs/            truth.jsonl (world ground truth, 10 Hz), uavN-ticks.jsonl (companion
+                     per-tick logs), one .log per process
+    tlogs/           MAVLink .tlog files (companion links and operator links)
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.kinematic import SimResult
+from sim.mission import FOLLOWERS, MissionRun
+
+# The paper's Table II (Oh et al., JGCD 2018; restated in shared/reference/equations.md):
+# metric -> {case: (LVFG, NMPC)}; out of communication as (uav1, uav2, both).
+PAPER_TABLE2: dict[str, dict[str, tuple[Any, Any]]] = {
+    "orbit_distance_m": {"case1": (10.51, 5.11), "case2": (10.72, 6.76), "case3": (13.10, 6.35)},
+    "height_m": {"case1": (5.80, 1.64), "case2": (6.77, 3.44), "case3": (5.41, 1.56)},
+    "angular_separation_deg": {"case1": (23.05, 27.95), "case2": (31.36, 28.82),
+                               "case3": (24.22, 20.13)},
+    "u_v_effort_m": {"case1": (111.53, 75.47), "case2": (95.75, 75.29), "case3": (67.87, 27.99)},
+    "u_chi_effort_rad": {"case1": (28.69, 28.49), "case2": (17.57, 16.93),
+                         "case3": (16.45, 15.99)},
+    "u_gamma_effort_rad": {"case1": (10.19, 3.73), "case2": (6.60, 4.18), "case3": (5.80, 2.09)},
+    "out_of_comm": {"case1": ((28, 27, 5), (1, 1, 0)), "case2": ((26, 14, 9), (2, 3, 0)),
+                    "case3": ((14, 16, 1), (2, 2, 0))},
+}
+METRIC_LABELS = {
+    "orbit_distance_m": "orbit distance abs(abs(r) - r_d) (m)",
+    "height_m": "height (m)",
+    "angular_separation_deg": "angular separation error (deg)",
+    "u_v_effort_m": "u_v effort, integral abs(u_v - v0) (m)",
+    "u_chi_effort_rad": "u_chi effort, integral abs(u_chi) (rad)",
+    "u_gamma_effort_rad": "u_gamma effort, integral abs(u_gamma) (rad)",
+    "out_of_comm": "out of comm., UAV1/UAV2 (both)",
+}
+
+
+def _ticks(path: Path) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    if not path.is_file():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("t"), int | float):
+            out.append(rec)
+    out.sort(key=lambda r: r["t"])
+    return out
+
+
+def _rates(t: np.ndarray, a: np.ndarray, angle: bool = False) -> np.ndarray:
+    if len(t) < 2:
+        return np.zeros_like(a)
+    d = np.diff(a)
+    if angle:
+        d = np.remainder(d + math.pi, 2 * math.pi) - math.pi
+    r = d / np.diff(t)
+    return np.concatenate([r[:1], 0.5 * (r[1:] + r[:-1]), r[-1:]]) if len(r) > 1 else \
+        np.concatenate([r, r])
+
+
+def sitl_result(run: MissionRun, orbits: Any | None = None) -> SimResult:
+    """The mission as a :class:`SimResult` (the kinematic backend's format)."""
+    s = run.truth.samples
+    p = run.params
+    t = np.asarray(s.t_s, dtype=float)
+    n = len(t)
+    ids = [sid for _, sid in FOLLOWERS]
+    states = np.zeros((len(ids), n, 8))
+    cmds = np.zeros((len(ids), n, 3))
+    solve = np.zeros((len(ids), n))
+    status: list[list[str]] = []
+    for j, (name, sid) in enumerate(FOLLOWERS):
+        rows = np.asarray(s.uav.get(sid, [[math.nan] * 7] * n), dtype=float)[:n]
+        states[j, :, 0:6] = rows[:, 0:6]
+        states[j, :, 6] = _rates(t, rows[:, 3], angle=True)
+        states[j, :, 7] = _rates(t, rows[:, 4])
+        ticks = _ticks(run.logs.get(name, Path("/nonexistent")))
+        tt = np.array([r["t"] for r in ticks]) if ticks else np.zeros(0)
+        st: list[str] = []
+        for k, tm in enumerate(t):
+            i = int(np.searchsorted(tt, run.t0_sim_s + tm + 1e-6)) - 1
+            rec = ticks[i] if i >= 0 else {}
+            c = rec.get("cmd")
+            if c and rec.get("state") in ("engaged", "degraded"):
+                cmds[j, k] = (c[0], c[1], rec.get("u_wgamma", 0.0) or 0.0)
+                solve[j, k] = (rec.get("solve_ms") or 0.0) * 1e-3
+            else:  # not commanding: the nominal orbit control (no effort counted)
+                cmds[j, k] = (p.uav.v0_m_s, 0.0, 0.0)
+            st.append(str(rec.get("guidance") or rec.get("state") or "none"))
+        status.append(st)
+    convoy = np.asarray(s.convoy_xy_m, dtype=float).reshape(n, 2)
+    oc = np.full((n, 2), math.nan)
+    oh = np.full(n, math.nan)
+    ov = np.zeros(n, dtype=bool)
+    if orbits is not None and n:
+        lk = orbits.lookup(convoy)
+        oc, oh, ov = lk.centre_xy_m, lk.height_m, np.asarray(lk.valid, dtype=bool)
+    fine = states[:, :, 0:3].copy()
+    return SimResult(t_s=t, convoy_xy_m=convoy, states=states, commands=cmds,
+                     orbit_centre_xy_m=oc, orbit_height_m=oh, orbit_valid=ov, status=status,
+                     solve_time_s=solve, fine_xyz_m=fine, guidance=run.config.guidance,
+                     counters=[run.summaries.get(name, {}).get("counters", {})
+                               for name, _ in FOLLOWERS])
+
+
+def table2(result: SimResult, run: MissionRun, umap: Any) -> dict[str, Any]:
+    """Table II figures of the run: from :mod:`sim.metrics`, with the out-of-communication
+    counts from the mission's own ground truth (the exact LOS test, sampled every Ts)."""
+    sm = importlib.import_module("sim.metrics")  # the NMPC area's metrics (shared)
+    out = dict(sm.table2_row(result, umap, run.params))
+    per, both = run.truth.out_counts()
+    out["out_of_comm"] = [*per, both]
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, list | tuple):
+        return f"{v[0]}/{v[1]} ({v[2]})"
+    if isinstance(v, float):
+        return f"{v:.2f}"
+    return str(v)
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    cfg = doc["run"]
+    case = cfg["case"]
+    col = 1 if cfg["guidance"] == "nmpc" else 0
+    lines = [
+        f"# SITL mission report: {case}, {cfg['guidance'].upper()}, {cfg['personality']}",
+        "",
+        f"- mission: {doc['run']['duration_s']:.0f} s of convoy route after route time 0 "
+        f"(simulator t0 = {doc['run']['t0_sim_s']:.1f} s), wind {cfg.get('wind') or 'none'}",
+        f"- wall time {doc['run']['wall_s']:.1f} s; the world ran at {doc['run']['sim_rate']:.1f}x "
+        "real time",
+        f"- samples every Ts = {doc['run']['ts_s']} s; ground truth from the JSBSim world, "
+        "out of communication by the exact LOS + range test",
+        "",
+        "| metric | this run | paper (same method) |",
+        "|---|---|---|",
+    ]
+    paper_ok = case in PAPER_TABLE2["height_m"]
+    for key, label in METRIC_LABELS.items():
+        if key not in doc["metrics"]:
+            continue
+        ref = _fmt(PAPER_TABLE2[key][case][col]) if paper_ok else "-"
+        lines.append(f"| {label} | {_fmt(doc['metrics'][key])} | {ref} |")
+    lines += ["", "## Companions", ""]
+    for name, summ in doc.get("companions", {}).items():
+        c = summ.get("counters", {})
+        lines.append(f"- {name}: final state {summ.get('state', '?')}, ticks {c.get('ticks')}, "
+                     f"overruns {c.get('overruns')}, missed {c.get('missed_ticks')}, "
+                     f"commands {c.get('commands')}, refused {c.get('refused')}; transitions "
+                     f"{summ.get('transitions', {})}")
+    if doc.get("relay_point"):
+        rp = doc["relay_point"]
+        lines.append(f"- relay UAV loiter point ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
+                     f"{rp['height_m']:.0f} m, radius {rp['radius_m']:.0f} m")
+    lines += ["", "## Files", ""]
+    for what, rel in doc.get("files", {}).items():
+        lines.append(f"- {what}: `{rel}`")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
+    """Write metrics.json, report.md and plots/ into the run's folder; return the document."""
+    from companion.orbit_table import OrbitTable
+    from gcs_bridge.urban import load_default_map
+
+    out = run.config.out_dir
+    umap = load_default_map()
+    with OrbitTable.load(run.config.table_path) as table:
+        result = sitl_result(run, table)
+    metrics = table2(result, run, umap)
+    np.savez_compressed(out / "samples.npz", t_s=result.t_s, convoy_xy_m=result.convoy_xy_m,
+                        states=result.states, commands=result.commands,
+                        orbit_centre_xy_m=result.orbit_centre_xy_m,
+                        orbit_height_m=result.orbit_height_m)
+    files = {"metrics": "metrics.json", "samples": "samples.npz"}
+    for k, pth in run.logs.items():
+        files[f"log {k}"] = str(pth.relative_to(out))
+    for k, pth in run.tlogs.items():
+        files[f"tlog {k}"] = str(pth.relative_to(out))
+    if plots:
+        files.update(_plots(result, umap, run, out / "plots"))
+    cfg = run.config
+    doc = {
+        "run": {"case": cfg.case, "guidance": cfg.guidance, "personality": cfg.personality,
+                "wind": cfg.wind, "speedup": cfg.speedup, "duration_s": run.duration_s,
+                "t0_sim_s": run.t0_sim_s, "ts_s": run.params.nmpc.ts_s, "wall_s": run.wall_s,
+                "sim_rate": run.sim_rate, "monitor_url": run.monitor_url,
+                "table": str(cfg.table_path)},
+        "metrics": metrics,
+        "companions": run.summaries,
+        "relay_point": run.relay_point,
+        "files": files,
+    }
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    (out / "report.md").write_text(markdown(doc))
+    return doc
+
+
+def _plots(result: SimResult, umap: Any, run: MissionRun, folder: Path) -> dict[str, str]:
+    sp = importlib.import_module("sim.plots")
+    folder.mkdir(parents=True, exist_ok=True)
+    made = sp.fig8(result, umap, run.params, folder,
+                   title=f"SITL {run.config.case} {run.config.guidance.upper()} "
+                         f"({run.config.personality})")
+    return {f"plot {Path(p).stem}": str(Path(p).relative_to(run.config.out_dir)) for p in made}
+
+
+def table2_side_by_side(rows: dict[tuple[str, str], dict[str, Any]],
+                        cases: Sequence[str] = ("case1", "case2", "case3")) -> str:
+    """Markdown: this project's SITL Table II beside the paper's, LVFG and NMPC per case."""
+    head = "| metric | " + " | ".join(
+        f"{c[-1:] and 'C' + c[-1]} {g} (paper)" for c in cases for g in ("LVFG", "NMPC")) + " |"
+    lines = [head, "|---|" + "---|" * (2 * len(cases))]
+    for key, label in METRIC_LABELS.items():
+        cells = []
+        for c in cases:
+            for col, g in enumerate(("lvfg", "nmpc")):
+                got = rows.get((c, g), {}).get(key)
+                ref = PAPER_TABLE2[key].get(c, (None, None))[col]
+                mine = _fmt(got) if got is not None else "-"
+                cells.append(f"{mine} ({_fmt(ref) if ref is not None else '-'})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
