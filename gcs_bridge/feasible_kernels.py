@@ -265,54 +265,73 @@ def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, n
 
 
 @njit(cache=True)
-def _clearance(px, py, cx, cy, rho, n, cosv, sinv):
+def _clearance(px, py, cx, cy, rho, n, cosv, sinv, stop2=-1.0, start=0):
     """Signed clearance of (px, py) in the stepped star polygon: distance to the nearest
-    boundary segment, negative if outside. Section k spans its sector at radius rho[k]."""
+    boundary segment, negative if outside. Section k spans its sector at radius rho[k];
+    its chord (arc replaced by the chord, so conservative) and the radial step to section
+    k + 1 are its two boundary segments.
+
+    Stops early (returning a value <= sqrt(stop2)) once some segment is within
+    sqrt(stop2); scans from section ``start``. Returns (clearance, nearest section)."""
     d = _TWO_PI / n
-    best = np.inf
-    for k in range(n):
-        # chord of section k between its sector edges (k -/+ 1/2), then the radial step
-        # at edge k + 1/2 from rho[k] to rho[k + 1]
-        c0, s0 = cosv[2 * k], sinv[2 * k]
-        c1, s1 = cosv[2 * k + 1], sinv[2 * k + 1]
-        r0 = rho[k]
-        r1 = rho[(k + 1) % n]
-        ax, ay = cx + r0 * c0, cy + r0 * s0
-        bx, by = cx + r0 * c1, cy + r0 * s1
-        dd = _seg_dist(px, py, ax, ay, bx, by)
-        if dd < best:
-            best = dd
-        qx, qy = cx + r1 * c1, cy + r1 * s1
-        dd = _seg_dist(px, py, bx, by, qx, qy)
-        if dd < best:
-            best = dd
-    # inside test: the point's section and radius (chord, not arc, so conservative)
     ang = math.atan2(py - cy, px - cx)
     k = int(math.floor(ang / d + 0.5)) % n
     rr = math.hypot(px - cx, py - cy)
-    rel = ang - k * d
-    chord = rho[k] * math.cos(d / 2.0) / max(math.cos(_wrap(rel)), 1e-12)
-    if rr > chord:
-        return -best
-    return best
+    chord = rho[k] * math.cos(d / 2.0) / max(math.cos(_wrap(ang - k * d)), 1e-12)
+    inside = rr <= chord
+    if not inside and stop2 >= 0.0:
+        return -1.0, start
+    best = np.inf
+    kbest = start
+    for i in range(n):
+        k = (start + i) % n
+        c1, s1 = cosv[2 * k + 1], sinv[2 * k + 1]
+        r0 = rho[k]
+        r1 = rho[(k + 1) % n]
+        ax, ay = cx + r0 * cosv[2 * k] - px, cy + r0 * sinv[2 * k] - py
+        bx, by = cx + r0 * c1 - px, cy + r0 * s1 - py
+        dx, dy = bx - ax, by - ay
+        ll = dx * dx + dy * dy
+        t = 0.0
+        if ll > 0.0:
+            t = min(1.0, max(0.0, -(ax * dx + ay * dy) / ll))
+        qx, qy = ax + t * dx, ay + t * dy
+        d2 = qx * qx + qy * qy
+        ex, ey = (r1 - r0) * c1, (r1 - r0) * s1
+        ll = ex * ex + ey * ey
+        t = 0.0
+        if ll > 0.0:
+            t = min(1.0, max(0.0, -(bx * ex + by * ey) / ll))
+        qx, qy = bx + t * ex, by + t * ey
+        d2 = min(d2, qx * qx + qy * qy)
+        if d2 < best:
+            best = d2
+            kbest = k
+            if best <= stop2:
+                break
+    v = math.sqrt(best)
+    return (v if inside else -v), kbest
 
 
 @njit(cache=True)
-def _inscribed(cx, cy, sx, sy, rho, n, cosv, sinv, need):
-    """Hill-climb the clearance from (sx, sy); stop early once ``need`` is reached."""
+def _climb(cx, cy, sx, sy, rho, n, cosv, sinv, step0, need):
+    """Hill-climb the clearance from (sx, sy) with 8-direction moves of halving steps; stop
+    as soon as the clearance reaches ``need`` (pass inf to climb to the top)."""
     bx, by = sx, sy
-    bc = _clearance(bx, by, cx, cy, rho, n, cosv, sinv)
-    step = 32.0
-    while step >= 0.5:
+    bc, kb = _clearance(bx, by, cx, cy, rho, n, cosv, sinv)
+    step = step0
+    while step >= 0.25:
         moved = True
-        while moved and bc < need + 5.0:
+        while moved:
+            if bc >= need:
+                return bx, by, bc
             moved = False
             for di in range(8):
                 ang = di * math.pi / 4.0
                 qx, qy = bx + step * math.cos(ang), by + step * math.sin(ang)
-                qc = _clearance(qx, qy, cx, cy, rho, n, cosv, sinv)
+                qc, kq = _clearance(qx, qy, cx, cy, rho, n, cosv, sinv, bc * bc if bc > 0.0 else -1.0, kb)
                 if qc > bc:
-                    bx, by, bc = qx, qy, qc
+                    bx, by, bc, kb = qx, qy, qc, kq
                     moved = True
         step *= 0.5
     return bx, by, bc
@@ -385,6 +404,8 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv,
     chord = math.cos(d / 2.0)
     area_need = math.pi * r_d * r_d
     r2 = r_d * r_d
+    warm = False
+    wx, wy = cx, cy
     nsteps = int(math.floor((h_max - h0) / dh + 1e-9)) + 1
     for i in range(nsteps):
         h = h0 + i * dh
@@ -408,12 +429,26 @@ def orbit_scan(cx, cy, za, r, n, m, h0, h_max, dh, r_d, centre_mode, cosv, sinv,
             continue
         px, py = cx + mx / n, cy + my / n
         if centre_mode == CENTRE_INSCRIBED:
-            px, py, clr = _inscribed(cx, cy, px, py, rho, n, cosv, sinv, r_d)
-            if clr < r_d:
-                qx, qy, qc = _inscribed(cx, cy, cx, cy, rho, n, cosv, sinv, r_d)
-                if qc > clr:
-                    px, py, clr = qx, qy, qc
+            # warm start from the previous height's best point; cold starts (the mean and
+            # the convoy) at the first height tried
+            if warm:
+                mpx, mpy = px, py
+                px, py, clr = _climb(cx, cy, wx, wy, rho, n, cosv, sinv, 8.0, r_d)
+                if clr < r_d:  # never worse than the paper's mean centre
+                    mc, _ = _clearance(mpx, mpy, cx, cy, rho, n, cosv, sinv, r2, 0)
+                    if mc >= r_d:
+                        px, py, clr = mpx, mpy, mc
+            else:
+                px, py, clr = _climb(cx, cy, px, py, rho, n, cosv, sinv, 32.0, r_d)
+                if clr < r_d:
+                    qx, qy, qc = _climb(cx, cy, cx, cy, rho, n, cosv, sinv, 32.0, r_d)
+                    if qc > clr:
+                        px, py, clr = qx, qy, qc
+                warm = True
+            wx, wy = px, py
             if clr >= r_d:
+                # the largest inscribed circle's centre at this height
+                px, py, clr = _climb(cx, cy, px, py, rho, n, cosv, sinv, 4.0, np.inf)
                 return True, px, py, h
             continue
         # quick reject on the chord midpoints (the paper's boundary-point test), then all

@@ -68,12 +68,12 @@ def run(quick: bool) -> dict[str, Any]:
 
     # --- per position ------------------------------------------------------------------
     pos = street_positions(umap, 100 if quick else 400, rng)
-    w, c, _ = _timed(lambda: [desired_orbit(umap, xy, params) for xy in pos], 3)
+    w, _c, _ = _timed(lambda: [desired_orbit(umap, xy, params) for xy in pos], 3)
     table.append(["desired_orbit, one call per street position", round(1e3 * w / len(pos), 3), "ms"])
-    w, c, _ = _timed(lambda: [FeasibleArea.build(umap, xy, params) for xy in pos[:100]], 3)
+    w, _c, _ = _timed(lambda: [FeasibleArea.build(umap, xy, params) for xy in pos[:100]], 3)
     table.append(["FeasibleArea.build (full 3-D area object)", round(1e3 * w / 100, 3), "ms"])
     pts = ball_points(np.array([*pos[0], 2.0]), 300.0, 20_000, rng)
-    w, c, _ = _timed(lambda: exact_visible(umap, np.array([*pos[0], 2.0]), pts, 300.0), 3)
+    w, _c, _ = _timed(lambda: exact_visible(umap, np.array([*pos[0], 2.0]), pts, 300.0), 3)
     table.append(["exact_visible per point (300 m range ball)", round(1e6 * w / len(pts), 2), "us"])
 
     # --- whole grids -------------------------------------------------------------------
