@@ -82,11 +82,19 @@ def check_table(path: str | Path, params: Params | None, map_hash: str | None) -
 # --- 3. solver -------------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class SampleProblem:
-    """A convoy driving east at ``speed`` through a valid table cell and the UAV on its orbit."""
+    """A convoy driving east and west (``speed_m_s`` at most, ``amplitude_m`` either side) about
+    a valid table cell, so a run of any length stays on the table; the UAV starts off its orbit."""
 
     state: VehicleState
     convoy_xy_m: np.ndarray  # (2,) at t = 0
-    convoy_v_m_s: np.ndarray  # (2,)
+    speed_m_s: float
+    amplitude_m: float
+
+    def convoy_at(self, t_s: np.ndarray) -> np.ndarray:
+        """Convoy positions (len(t), 2) at mission times ``t_s``."""
+        t = np.asarray(t_s, dtype=float)
+        dx = self.amplitude_m * np.sin(self.speed_m_s * t / self.amplitude_m)
+        return self.convoy_xy_m + np.column_stack([dx, np.zeros_like(dx)])
 
 
 def sample_problem(params: Params, table: Any | None) -> tuple[SampleProblem, Callable[[np.ndarray], OrbitLookup]]:
@@ -119,7 +127,8 @@ def sample_problem(params: Params, table: Any | None) -> tuple[SampleProblem, Ca
     # Start well off the orbit, 20 m low and flying away from it, so the solver has work.
     state = VehicleState(stamp_s=0.0, x_m=float(c[0]) + 3 * r, y_m=float(c[1]), z_m=h - 20.0,
                          chi_rad=0.0, gamma_rad=0.0, airspeed_m_s=params.uav.v0_m_s)
-    return SampleProblem(state, np.asarray(convoy, dtype=float), np.array([2.0, 0.0])), lookup
+    amp = 100.0 if table is None else max(5.0, min(100.0, (x1 - x0) / 4, (y1 - y0) / 4))
+    return SampleProblem(state, np.asarray(convoy, dtype=float), 2.0, amp), lookup
 
 
 def mirrored_pair(plan: Any, centres_xy_m: np.ndarray) -> Any:
@@ -129,6 +138,8 @@ def mirrored_pair(plan: Any, centres_xy_m: np.ndarray) -> Any:
 
     xyz = np.array(plan.positions(), dtype=float)
     xyz[:, :2] = 2.0 * np.asarray(centres_xy_m, dtype=float) - xyz[:, :2]
+    if not np.all(np.isfinite(xyz)):
+        return None  # a stage without an orbit: no pair plan this tick (as if it were stale)
     return PairPlan(stamp_s=plan.stamp_s, ts_s=plan.ts_s, xyz_m=xyz)
 
 
@@ -157,7 +168,7 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
         t = k * ts
         t_start = timer()
         stages = t + ts * np.arange(n + 1)
-        xy = prob.convoy_xy_m + np.outer(stages, prob.convoy_v_m_s)
+        xy = prob.convoy_at(stages)
         orbits = lookup(xy)
         try:
             out = nmpc.step(GuidanceInput(state=state, orbits=orbits,

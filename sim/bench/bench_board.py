@@ -55,7 +55,7 @@ def _child(backend: str, ticks: int, table_path: str) -> dict[str, Any]:
     for k in range(ticks):
         t = k * ts
         a = time.perf_counter()
-        xy = prob.convoy_xy_m + np.outer(t + ts * np.arange(n + 1), prob.convoy_v_m_s)
+        xy = prob.convoy_at(t + ts * np.arange(n + 1))
         orbits = lookup(xy)
         out = nmpc.step(GuidanceInput(state=state, orbits=orbits, radius_m=params.orbit.r_d_m,
                                       pair=pair))
