@@ -362,3 +362,24 @@ def test_reposition_radius_and_direction(air: Link) -> None:
         prev = c
     assert 105.0 < sum(d) / len(d) < 140.0
     assert sum(turn) < -100.0  # param4 < 0: counter-clockwise
+
+
+def test_heading_vs_course_in_a_crosswind() -> None:
+    from sim.fdm import Wind
+
+    cfg = _cfg(start="air", boot_delay_s=0.0, wind=Wind(7.0, 270.0))  # blows towards east
+    with World([cfg], speedup=None) as w:
+        link = Link(w)
+        link.pump(1.0)
+        cmd = mav.MAV_CMD_GUIDED_CHANGE_HEADING
+        assert link.long(cmd, mav.HEADING_TYPE_COURSE_OVER_GROUND, 0.0, 5.0) == A
+        link.pump(25.0)
+        assert abs(angle_diff_deg(link.cog_deg(), 0.0)) < 4.0  # the track points north...
+        yaw = math.degrees(link.last("ATTITUDE").yaw) % 360.0
+        assert angle_diff_deg(yaw, 0.0) < -10.0  # ...crabbing into the wind (nose west)
+        assert link.long(cmd, mav.HEADING_TYPE_HEADING, 0.0, 5.0) == A
+        link.pump(20.0)
+        yaw = math.degrees(link.last("ATTITUDE").yaw) % 360.0
+        assert abs(angle_diff_deg(yaw, 0.0)) < 4.0  # the nose points north...
+        assert angle_diff_deg(link.cog_deg(), 0.0) > 10.0  # ...and the track drifts east
+        link.close()
