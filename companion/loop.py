@@ -131,6 +131,7 @@ class Companion:
         expect_pair: bool = True,
         on_tick: Callable[[Decision], object] | None = None,
         approach_m: float | None = None,
+        accept_suboptimal: bool = True,
     ) -> None:
         self.p = params
         self.uav_id = uav_id
@@ -152,6 +153,7 @@ class Companion:
         n_ts = params.nmpc.horizon * params.nmpc.ts_s
         self.approach_m = approach_m if approach_m is not None else 2.0 * params.uav.v0_m_s * n_ts
         self.approaching = False
+        self.accept_suboptimal = accept_suboptimal
         self.on_tick = on_tick
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
@@ -316,6 +318,11 @@ class Companion:
                 self.counters.guidance_errors += 1
                 log.warning("guidance %s raised %s: %s", g.name, exc.__class__.__name__, exc)
                 continue
+            if out.status == GuidanceStatus.SUBOPTIMAL and not self.accept_suboptimal \
+                    and g is not self.fallback:
+                self.counters.guidance_status["suboptimal_rejected"] = \
+                    self.counters.guidance_status.get("suboptimal_rejected", 0) + 1
+                continue  # an iterate stopped at max_iter: LVFG flies this tick
             if g is self.fallback and out.status == GuidanceStatus.OK and not self.approaching:
                 out = GuidanceOutput(out.plan, out.command, GuidanceStatus.FALLBACK_LVFG,
                                      out.solve_time_s, out.iterations, out.cost, out.detail)

@@ -192,3 +192,12 @@ def test_over_real_udp_the_autopilot_sees_the_right_messages(params):
             link.pump(blocking_s=0.02)
         ack = link.ack(mav.MAV_CMD_GUIDED_CHANGE_SPEED)
         assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+
+
+def test_climb_comes_from_the_plans_horizon(params):
+    port = RecordingPort()
+    ad = ArduPlaneAdapter(port, params, ORIGIN)
+    plan = tuple((10.0 + 0.5 * k, 0.0, 0.0, 80.0 - 1.0 * k) for k in range(7))  # -2 m/s
+    ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0), state(), 10.0, plan)
+    alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
+    assert alt - 80.0 == pytest.approx(-2.0 * params.companion.tick_s)

@@ -360,3 +360,36 @@ def test_px4_primes_while_waiting_and_streams_while_engaged(params):
         clock.advance(0.1)
         comp.stream()
     assert len(link.of("attitude")) >= 5  # 10 Hz between solves
+
+
+class Suboptimal(Slow):
+    def step(self, inp):
+        out = self.inner.step(inp)
+        return replace(out, status=GuidanceStatus.SUBOPTIMAL)
+
+
+def test_suboptimal_iterates_flown_or_replaced_by_lvfg(rig, params):
+    comp, clock, link, bus, _ = rig
+    comp.guidance = Suboptimal(Lvfg(params), ManualClock())
+    feed(bus, clock)
+    assert tick(comp, clock).state == State.ENGAGED  # accepted by default
+    assert comp.last_output.status == GuidanceStatus.SUBOPTIMAL
+    comp.accept_suboptimal = False
+    feed(bus, clock)
+    d = tick(comp, clock)
+    assert comp.last_output.status == GuidanceStatus.FALLBACK_LVFG
+    assert "solver_fallback" in d.reasons and link.of("attitude")
+    assert comp.counters.guidance_status["suboptimal_rejected"] == 1
+
+
+def test_far_from_the_orbit_lvfg_flies_the_approach(rig, params):
+    comp, clock, link, bus, log = rig
+    link.vs = replace(link.vs, x_m=-900.0)
+    feed(bus, clock)
+    tick(comp, clock)
+    assert comp.approaching and comp.last_output.status == GuidanceStatus.OK
+    assert json.loads(log.getvalue().splitlines()[-1])["guidance"] == "approach"
+    link.vs = replace(link.vs, x_m=-45.0)  # on the orbit: the NMPC again
+    feed(bus, clock)
+    tick(comp, clock)
+    assert not comp.approaching

@@ -68,6 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", default="monotonic", choices=["monotonic", "telemetry"],
                    help="monotonic in flight; telemetry (autopilot boot time) in SITL")
     p.add_argument("--guidance", default="nmpc", choices=["nmpc", "lvfg"])
+    p.add_argument("--nmpc-suboptimal", default="accept", choices=["accept", "lvfg"],
+                   help="an NMPC iterate stopped at max_iter: fly it, or fly LVFG that tick")
     p.add_argument("--ardupilot-turn", default="roll", choices=list(TURNS))
     p.add_argument("--ardupilot-climb", default="altitude", choices=list(CLIMBS))
     p.add_argument("--px4-method", default="attitude", choices=list(METHODS))
@@ -227,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
             link=link, make_adapter=factory, clock=clock, bus=zl, mission_offset_s=offset,
             log_file=log_out, stream_hz=args.px4_stream_hz, cost_timer=time.perf_counter,
             expect_pair=args.pair_id is not None,
+            accept_suboptimal=args.nmpc_suboptimal == "accept",
             on_tick=lambda d: wd.tick(f"{args.uav_id}: {d.text}"),
         )
         t_end = clock.now() + args.duration if args.duration else None
