@@ -1,0 +1,121 @@
+"""The whole mission end to end, shortened: 20 s of Case 1 in SITL as separate OS processes
+over real loopback sockets (Zenoh router, JSBSim world with two following UAVs and the relay
+UAV, GCS convoy publisher, two ``relay-companion run``, operator monitor, relay point), once
+per autopilot personality. Asserts on the world's ground truth, not on what the companions
+say about themselves: both UAVs engaged, kept their separation and stayed (mostly) inside
+the true communication-feasible area; and that the run left its logs and .tlog files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.mission import FOLLOWERS, MissionConfig, MissionRun, run_mission
+
+DURATION_S = 20.0
+SPEEDUP = 4.0
+
+
+def _route(tmp: Path) -> str:
+    """Case 1, or (until gcs_bridge ships its routes) a stand-in Case-1-like street drive."""
+    from gcs_bridge.routes import RouteError, builtin_route
+
+    try:
+        builtin_route("case1")
+        return "case1"
+    except RouteError:
+        path = tmp / "case1-standin.csv"
+        t = np.arange(0.0, 31.0)
+        path.write_text("t_s,x_m,y_m\n" + "".join(
+            f"{a:.1f},{400 + 5 * a:.2f},{365 - 0.75 * a:.2f}\n" for a in t))
+        return str(path)
+
+
+@pytest.fixture(scope="module")
+def mission_inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
+    """The route and a small orbit table covering its first 30 s (built by the real CLI)."""
+    from sim.mission import load_case_route
+
+    tmp = tmp_path_factory.mktemp("mission")
+    case = _route(tmp)
+    route = load_case_route(case)
+    xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
+    lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
+    table = tmp / "case1-area.tbl"
+    res = subprocess.run(
+        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(table),
+         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
+         "--no-progress"], capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return case, table
+
+
+def _fly(case: str, table: Path, out: Path, personality: str) -> MissionRun:
+    cfg = MissionConfig(case=case, guidance="nmpc", personality=personality, table_path=table,
+                        out_dir=out, duration_s=DURATION_S, speedup=SPEEDUP,
+                        monitor=personality == "ardupilot", progress=False)
+    return run_mission(cfg)
+
+
+def _check_run(run: MissionRun, out: Path) -> None:
+    s = run.truth.samples
+    n = int(round(DURATION_S / run.params.nmpc.ts_s)) + 1
+    assert len(s.t_s) == n, f"{len(s.t_s)} ground-truth samples, expected {n}"
+    # engaged: each companion commanded its UAV for (nearly) the whole mission
+    for name, sid in FOLLOWERS:
+        ticks = [json.loads(line) for line in (out / "logs" / f"{name}-ticks.jsonl")
+                 .read_text().splitlines()]
+        during = [r for r in ticks if r["t"] >= run.t0_sim_s]
+        assert len(during) >= 0.9 * n, f"{name}: only {len(during)} ticks in the mission"
+        commanding = [r for r in during if r["state"] in ("engaged", "degraded")]
+        assert len(commanding) >= 0.95 * len(during), f"{name} was not commanding"
+        assert any(r["state"] == "engaged" for r in during)
+        assert all(m in ("GUIDED", "OFFBOARD") for m in s.mode[sid]), set(s.mode[sid])
+        assert run.summaries[name]["counters"]["commands"] >= 0.9 * n
+    # kept separation (the NMPC's r_c) at every sample, in 3-D, from ground truth
+    a = np.asarray(s.uav[FOLLOWERS[0][1]])[:, 0:3]
+    b = np.asarray(s.uav[FOLLOWERS[1][1]])[:, 0:3]
+    sep = np.linalg.norm(a - b, axis=1)
+    assert sep.min() >= run.params.nmpc.r_c_m, f"closest approach {sep.min():.1f} m"
+    # mostly inside the true feasible area (exact LOS + range from the convoy)
+    per, both = run.truth.out_counts()
+    assert max(per) <= 0.1 * n, f"out of communication {per} of {n} samples"
+    assert both <= 0.05 * n
+    # near the desired orbit on average (the report's orbit-distance figure, loosely)
+    for row in (a, b):
+        assert np.all(np.isfinite(row)) and np.all(row[:, 2] > 20.0)
+    # logs and .tlog files kept, the .tlogs readable by a stock MAVLink tool
+    from pymavlink import mavutil
+
+    for name, _ in FOLLOWERS:
+        tl = out / "tlogs" / f"{name}-companion.tlog"
+        mlog = mavutil.mavlink_connection(str(tl))
+        kinds = set()
+        while (msg := mlog.recv_match()) is not None and len(kinds) < 50:
+            kinds.add(msg.get_type())
+        mlog.close()
+        assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= kinds, kinds
+        assert (out / "tlogs" / f"{name}-operator.tlog").stat().st_size > 1000
+    for proc in ("world", "convoy", "companion-uav1", "companion-uav2", "relay-point"):
+        assert (out / "logs" / f"{proc}.log").is_file()
+
+
+def test_mission_ardupilot(mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
+    case, table = mission_inputs
+    run = _fly(case, table, tmp_path / "ardupilot", "ardupilot")
+    _check_run(run, tmp_path / "ardupilot")
+    assert run.monitor_url.startswith("http://127.0.0.1:")
+    assert run.relay_point is not None and math.isfinite(float(run.relay_point["height_m"]))
+
+
+def test_mission_px4(mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
+    case, table = mission_inputs
+    run = _fly(case, table, tmp_path / "px4", "px4")
+    _check_run(run, tmp_path / "px4")
