@@ -1,0 +1,524 @@
+"""The paper's NMPC (Section IV, Eqs. 12-23, 38, 39) for one relay UAV of a pair.
+
+Built once with CasADi (single shooting: the Euler model of Eq. 11 is unrolled symbolically,
+so the decision vector is the N controls plus one slack per stage), solved every tick:
+
+- cost Eqs. 12-17 with per-stage orbits (centre, height) and the pair UAV's predicted
+  positions (the d~ term is switched off when there is no pair plan);
+- control limits Eqs. 19-21 as hard bounds;
+- UAV-UAV separation r_c (Eq. 22), circular no-fly zones (Eq. 23, with each zone's own
+  radius) and the flight-path angle limit as soft constraints ``S_k <= s_k, s_k >= 0`` with
+  an exact penalty ``mu_c (s_k + s_k^2 / 2)`` in the cost: the problem is always feasible,
+  and with no violation available the slack is zero, so the constraint holds exactly;
+- warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
+- solver by measurement (docs/benchmarks.md): ``sqpmethod`` + ``qrqp`` with the exact
+  Hessian (default, params.nmpc.solver) or IPOPT; one stacked parameter vector per call.
+
+A failed or late solve falls back, for that tick, to the last plan shifted, then to LVFG;
+every case is counted in :attr:`Nmpc.counters`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from companion.guidance import (
+    FloatArray,
+    GuidanceCounters,
+    GuidanceError,
+    GuidanceInput,
+    GuidanceOutput,
+    GuidanceStatus,
+    Plan,
+    check_input,
+    command_from_plan,
+    shifted,
+)
+from companion.lvfg import Lvfg
+from companion.model import (
+    IGAMMA,
+    INTEGRATORS,
+    IUV,
+    IUWCHI,
+    IUWGAMMA,
+    IX,
+    IY,
+    IZ,
+    NU,
+    NX,
+    discrete_step,
+    rollout,
+    state_vector,
+)
+from companion.params import Params
+
+_EPS_D = 1e-6  # smoothing inside square roots (m^2, normalised units)
+
+# QP solvers for sqpmethod and their quiet options (measured in docs/benchmarks.md)
+QP_SOLVERS: dict[str, dict[str, Any]] = {
+    "daqp": {},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+}
+
+
+def jit_available() -> bool:
+    """True if a C compiler is on PATH for generated solver code (the board may have none)."""
+    return _compiler() is not None
+
+
+def _compiler() -> str | None:
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def default_cache_dir() -> Path:
+    """Where compiled solvers are kept: ``$CONVOY_RELAY_CACHE/nmpc`` or ``~/.cache/...``."""
+    base = os.environ.get("CONVOY_RELAY_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "convoy-relay"
+    )
+    return Path(base) / "nmpc"
+
+
+def compile_function(fn: ca.Function, cache_dir: Path) -> ca.Function:
+    """C code of ``fn`` compiled with gcc -O2 into ``cache_dir`` (keyed by the code's hash,
+    so the same problem is compiled once per machine) and loaded back. Raises RuntimeError
+    with the compiler's message if that fails."""
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler on PATH")
+    cdir = Path(ca.__file__).resolve().parent
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+        gen.add(fn)
+        gen.generate(tmp + os.sep)
+        src = Path(tmp, f"{fn.name()}.c").read_bytes()
+        key = hashlib.sha256(src + str(ca.CasadiMeta.version()).encode()).hexdigest()[:16]
+        so = cache_dir / f"{fn.name()}_{key}.so"
+        if not so.is_file():
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            part = so.with_suffix(f".{os.getpid()}.part")
+            cmd = [cc, "-O2", "-fPIC", "-shared", str(Path(tmp, f"{fn.name()}.c")),
+                   f"-I{cdir / 'include'}", f"-L{cdir}", "-l:libdaqpstat.a", "-lm", "-o", str(part)]
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+            if res.returncode != 0:
+                raise RuntimeError(f"compiling the NMPC failed: {res.stderr.strip()[-400:]}")
+            part.replace(so)
+    return ca.external(fn.name(), str(so))
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """Where each block sits in the stacked parameter vector."""
+
+    n: int
+    m: int  # no-fly zone slots
+
+    @property
+    def x0(self) -> slice:
+        return slice(0, NX)
+
+    @property
+    def centre(self) -> slice:  # (N+1) x 2, row-major
+        return slice(NX, NX + 2 * (self.n + 1))
+
+    @property
+    def height(self) -> slice:
+        a = NX + 2 * (self.n + 1)
+        return slice(a, a + self.n + 1)
+
+    @property
+    def pair(self) -> slice:  # (N+1) x 3
+        a = NX + 3 * (self.n + 1)
+        return slice(a, a + 3 * (self.n + 1))
+
+    @property
+    def scalars(self) -> slice:  # r_d, pair on/off, r_c
+        a = NX + 6 * (self.n + 1)
+        return slice(a, a + 3)
+
+    @property
+    def nfz(self) -> slice:  # m x (cx, cy, radius, on)
+        a = NX + 6 * (self.n + 1) + 3
+        return slice(a, a + 4 * self.m)
+
+    @property
+    def size(self) -> int:
+        return NX + 6 * (self.n + 1) + 3 + 4 * self.m
+
+
+class Nmpc:
+    """One UAV's NMPC. ``step`` is the :class:`companion.guidance.Guidance` entry point.
+
+    ``backend``: ``"auto"`` compiles the solver to C when a compiler is available and falls
+    back to CasADi's interpreter otherwise (the reason is in :attr:`backend_note`);
+    ``"codegen"`` insists (raises if it cannot); ``"interpreted"`` never compiles.
+    """
+
+    name = "nmpc"
+
+    def __init__(
+        self,
+        params: Params,
+        *,
+        horizon: int | None = None,
+        max_no_fly: int = 4,
+        solver: str | None = None,
+        qpsol: str = "daqp",
+        max_iter: int | None = None,
+        tol: float = 1e-6,
+        integrator: str = "lag_simpson",
+        hessian: str = "gauss-newton",
+        backend: str = "auto",
+        cache_dir: Path | None = None,
+        deadline_s: float | None = None,
+        timer: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self._p = params
+        self._n = int(horizon if horizon is not None else params.nmpc.horizon)
+        if not 1 <= self._n <= 200:
+            raise ValueError(f"horizon must be in [1, 200], got {self._n}")
+        if max_no_fly < 0:
+            raise ValueError(f"max_no_fly must be >= 0, got {max_no_fly}")
+        self._solver_name = solver or params.nmpc.solver
+        if self._solver_name not in ("sqpmethod", "ipopt"):
+            raise ValueError(f"solver must be 'sqpmethod' or 'ipopt', got {self._solver_name!r}")
+        if qpsol not in QP_SOLVERS:
+            raise ValueError(f"qpsol must be one of {', '.join(QP_SOLVERS)}, got {qpsol!r}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        if hessian not in ("gauss-newton", "exact"):
+            raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
+        self._hessian = hessian
+        if backend not in ("auto", "codegen", "interpreted"):
+            raise ValueError(f"backend must be 'auto', 'codegen' or 'interpreted', got {backend!r}")
+        self._ts = params.nmpc.ts_s
+        self._m = max_no_fly
+        self._qpsol = qpsol
+        self._integrator = integrator
+        self._max_iter = int(max_iter if max_iter is not None else params.nmpc.max_iter)
+        self._deadline_s = deadline_s if deadline_s is not None else 0.8 * params.companion.tick_s
+        self._timer = timer
+        self._lay = _Layout(self._n, self._m)
+        self._lvfg = Lvfg(params, horizon=self._n)
+        self._kkt_tol = max(100.0 * tol, 1e-5)
+        self._fn: ca.Function
+        self._build(tol)
+        self.backend = "interpreted"
+        self.backend_note = "interpreted by request" if backend == "interpreted" else ""
+        if backend != "interpreted":
+            if self._solver_name != "sqpmethod":
+                if backend == "codegen":
+                    raise RuntimeError("code generation is only supported for sqpmethod")
+                self.backend_note = "IPOPT is not code-generated: interpreted"
+            else:
+                try:
+                    self._fn = compile_function(self._fn, cache_dir or default_cache_dir())
+                    self.backend = "codegen"
+                except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+                    if backend == "codegen":
+                        raise
+                    self.backend_note = f"code generation unavailable ({exc}): interpreted"
+        self.counters = GuidanceCounters()
+        self._last: Plan | None = None
+        self._lam: FloatArray | None = None
+
+    # ------------------------------------------------------------------ build
+    @property
+    def horizon(self) -> int:
+        return self._n
+
+    @property
+    def ts_s(self) -> float:
+        return self._ts
+
+    @property
+    def solver_name(self) -> str:
+        return f"{self._solver_name}+{self._qpsol}" if self._solver_name == "sqpmethod" else "ipopt"
+
+    def _build(self, tol: float) -> None:
+        p, n, m, lay = self._p, self._n, self._m, self._lay
+        uav, w = p.uav, p.nmpc
+        P = ca.SX.sym("p", lay.size)
+        U = ca.SX.sym("u", NU, n)
+        S = ca.SX.sym("s", n)
+        x = P[lay.x0]
+        cen = ca.reshape(P[lay.centre], 2, n + 1)
+        hgt = P[lay.height]
+        pair = ca.reshape(P[lay.pair], 3, n + 1)
+        r_d, pair_on, r_c = P[lay.scalars][0], P[lay.scalars][1], P[lay.scalars][2]
+        nfz = ca.reshape(P[lay.nfz], 4, m) if m else ca.SX(4, 0)
+        rd2 = r_d * r_d
+        w0 = uav.v0_m_s / r_d
+        g: list[Any] = []
+        res: list[Any] = []  # weighted residuals: cost = 1/2 |res|^2 + mu_c sum(s + s^2/2)
+        gmax2 = uav.gamma_max_rad**2
+        xs: list[Any] = [x]
+        for k in range(n + 1):
+            rk = x[IX : IY + 1] - cen[:, k]
+            rpk = pair[0:2, k] - cen[:, k]
+            nr2 = ca.dot(rk, rk)
+            rt = (rd2 - nr2) / rd2
+            dt = pair_on * (ca.dot(rk, rpk) + ca.sqrt(nr2 + _EPS_D) * ca.norm_2(rpk)) / rd2
+            ht = (hgt[k] ** 2 - x[IZ] ** 2) / hgt[k] ** 2
+            if k < n:
+                u = U[:, k]
+                res += [math.sqrt(w.q_r) * rt, math.sqrt(w.q_d) * dt, math.sqrt(w.q_h) * ht]
+                res += [
+                    math.sqrt(w.r_v) * (u[IUV] - uav.v0_m_s) / uav.v_max_m_s,
+                    math.sqrt(w.r_wchi) * (u[IUWCHI] - w0) / uav.w_chi_max_rad_s,
+                    math.sqrt(w.r_wgamma) * u[IUWGAMMA] / uav.w_gamma_max_rad_s,
+                ]
+            else:
+                res += [math.sqrt(w.p_r) * rt, math.sqrt(w.p_d) * dt, math.sqrt(w.p_h) * ht]
+            if k >= 1:
+                s = S[k - 1]
+                d3 = x[IX : IZ + 1] - pair[:, k]
+                sep = (r_c - ca.sqrt(ca.dot(d3, d3) + _EPS_D)) / r_c
+                g.append(pair_on * sep - s)
+                for j in range(m):
+                    dz = x[IX : IY + 1] - nfz[0:2, j]
+                    rad = nfz[2, j]
+                    g.append(nfz[3, j] * (rad - ca.sqrt(ca.dot(dz, dz) + _EPS_D)) / rad - s)
+                g.append(x[IGAMMA] ** 2 / gmax2 - 1.0 - s)
+            if k < n:
+                x = discrete_step(x, U[:, k], uav, self._ts, self._integrator)
+                xs.append(x)
+        rvec = ca.vertcat(*res)
+        cost = 0.5 * ca.dot(rvec, rvec) + w.mu_c * (ca.sum1(S) + 0.5 * ca.dot(S, S))
+        wvec = ca.vertcat(ca.vec(U), S)
+        gvec = ca.vertcat(*g)
+        nw, ng = int(wvec.shape[0]), int(gvec.shape[0])
+        self._nw, self._ng = nw, ng
+        nlp = {"x": wvec, "p": P, "f": cost, "g": gvec}
+        if self._solver_name == "sqpmethod":
+            opts: dict[str, Any] = {
+                "qpsol": self._qpsol,
+                "qpsol_options": dict(QP_SOLVERS[self._qpsol], error_on_fail=False),
+                "hessian_approximation": "exact",
+                "max_iter": self._max_iter,
+                "tol_pr": tol,
+                "tol_du": tol,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "error_on_fail": False,
+            }
+        else:
+            opts = {
+                "ipopt": {"print_level": 0, "max_iter": max(self._max_iter, 100), "tol": tol,
+                          "sb": "yes"},
+                "print_time": False,
+                "error_on_fail": False,
+            }
+        if self._solver_name == "sqpmethod" and self._hessian == "gauss-newton":
+            # J^T J of the weighted residuals (+ the slack penalty's curvature): positive
+            # semi-definite whatever the constraints do, so the QP stays convex
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
+            jr = ca.jacobian(rvec, wvec)
+            hdiag = ca.DM(np.concatenate([np.zeros(NU * n), np.full(n, w.mu_c)]))
+            hgn = lam_f * (ca.mtimes(jr.T, jr) + ca.diag(hdiag))
+            opts["hess_lag"] = ca.Function(
+                "nmpc_hess_gn", [wvec, P, lam_f, lam_g], [hgn],
+                ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"],
+            )
+        solver = ca.nlpsol("nmpc_nlp", self._solver_name, nlp, opts)
+        lo = np.tile([uav.v0_m_s - uav.v_max_m_s, -uav.w_chi_max_rad_s, -uav.w_gamma_max_rad_s], n)
+        hi = np.tile([uav.v0_m_s + uav.v_max_m_s, uav.w_chi_max_rad_s, uav.w_gamma_max_rad_s], n)
+        lbx = np.concatenate([lo, np.zeros(n)])
+        ubx = np.concatenate([hi, np.full(n, np.inf)])
+        self._u_lo, self._u_hi = lo.reshape(n, NU), hi.reshape(n, NU)
+        # one stacked input z = (w0, p, lam_x0, lam_g0), one stacked output
+        # y = (w, f, lam_x, lam_g, kkt, viol): a single conversion each way per tick
+        npar = lay.size
+        z = ca.MX.sym("z", nw + npar + nw + ng)
+        w0s, ps, lxs, lgs = ca.vertsplit(z, [0, nw, nw + npar, nw + npar + nw, nw + npar + nw + ng])
+        r = solver(x0=w0s, p=ps, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=0.0, lam_x0=lxs, lam_g0=lgs)
+        # solver-independent status: KKT stationarity and primal violation at the result
+        ws, ps2 = ca.SX.sym("w", nw), ca.SX.sym("p", npar)
+        fs, gs = ca.substitute([cost, gvec], [wvec, P], [ws, ps2])
+        lgx, lxx = ca.SX.sym("lg", ng), ca.SX.sym("lx", nw)
+        stat = ca.gradient(fs, ws) + ca.jtimes(gs, ws, lgx, True) + lxx
+        viol = ca.mmax(ca.vertcat(gs, lbx - ws, ws - np.where(np.isinf(ubx), 1e20, ubx), 0))
+        kkt = ca.Function("nmpc_kkt", [ws, ps2, lgx, lxx], [ca.norm_inf(stat), viol, fs])
+        k_out = kkt(r["x"], ps, r["lam_g"], r["lam_x"])
+        roll = ca.Function("nmpc_roll", [wvec, P], [ca.vec(ca.horzcat(*xs))])
+        xsol = roll(r["x"], ps)
+        y = ca.vertcat(r["x"], r["f"], r["lam_x"], r["lam_g"], xsol, k_out[0], k_out[1])
+        self._fn = ca.Function("nmpc_step", [z], [y])
+        self._solver = solver
+        self._f_fn = ca.Function("nmpc_f", [wvec, P], [cost])
+        self._g_fn = ca.Function("nmpc_g", [wvec, P], [gvec])
+        self._zbuf = np.zeros(nw + npar + nw + ng)
+
+    # ------------------------------------------------------------------ tick
+    def reset(self) -> None:
+        self.counters = GuidanceCounters()
+        self._last = None
+        self._lam = None
+        self._lvfg.reset()
+
+    def initial_guess(self, radius_m: float) -> FloatArray:
+        """Eq. (38): u = (v0, v0 / r_d, 0) at every stage."""
+        u = self._p.uav
+        return np.tile([u.v0_m_s, u.v0_m_s / radius_m, 0.0], (self._n, 1))
+
+    def pack(self, inp: GuidanceInput, x0: FloatArray, cen: FloatArray, hgt: FloatArray) -> FloatArray:
+        """The stacked parameter vector for one solve (exposed for the benchmark)."""
+        lay, n = self._lay, self._n
+        pv = np.empty(lay.size)
+        pv[lay.x0] = x0
+        pv[lay.centre] = cen.reshape(-1)
+        pv[lay.height] = hgt
+        if inp.pair is not None:
+            times = inp.state.stamp_s + self._ts * np.arange(n + 1)
+            pv[lay.pair] = inp.pair.positions_at(times).reshape(-1)
+            on = 1.0
+        else:
+            pv[lay.pair] = np.repeat(x0[None, IX : IZ + 1] + 1e4, n + 1, axis=0).reshape(-1)
+            on = 0.0
+        pv[lay.scalars] = (inp.radius_m, on, self._p.nmpc.r_c_m)
+        z = np.zeros((self._m, 4))
+        z[:, 2] = 1.0
+        # zones are kept at the sampling instants only: inflate each so that the straight
+        # chord between two samples outside it (at most (v0 + v_max) Ts long) misses the zone
+        half = 0.5 * (self._p.uav.v0_m_s + self._p.uav.v_max_m_s) * self._ts
+        for i, nf in enumerate(inp.no_fly):
+            z[i] = (nf.centre_x_m, nf.centre_y_m, math.hypot(nf.radius_m, half), 1.0)
+        pv[lay.nfz] = z.reshape(-1)
+        return pv
+
+    def step(self, inp: GuidanceInput) -> GuidanceOutput:
+        t0 = self._timer()
+        c = self.counters
+        c.ticks += 1
+        cen, hgt, filled = check_input(inp, self._n)
+        if len(inp.no_fly) > self._m:
+            raise GuidanceError(
+                f"{len(inp.no_fly)} no-fly zones but this NMPC was built for {self._m} "
+                "(raise max_no_fly)"
+            )
+        c.orbit_filled += filled
+        x0 = state_vector(inp.state)
+        if not np.all(np.isfinite(hgt)):
+            return self._fallback(inp, x0, t0, "no valid orbit at any stage")
+        nw, ng, npar = self._nw, self._ng, self._lay.size
+        z = self._zbuf
+        z[: NU * self._n] = self._warm_start(inp).reshape(-1)
+        z[NU * self._n : nw] = 0.0
+        z[nw : nw + npar] = self.pack(inp, x0, cen, hgt)
+        if self._lam is not None:
+            z[nw + npar :] = self._lam
+        else:
+            z[nw + npar :] = 0.0
+        try:
+            y = np.array(self._fn.call([z])[0].nonzeros())
+        except RuntimeError as exc:  # a QP/evaluation failure inside the solver
+            c.failed += 1
+            self._lam = None
+            return self._fallback(inp, x0, t0, f"solver error: {str(exc).splitlines()[-1][:120]}")
+        elapsed = self._timer() - t0
+        wsol, cost = y[:nw], float(y[nw])
+        kkt, viol = float(y[-2]), float(y[-1])
+        if not np.all(np.isfinite(y)) or viol > 1e-4:
+            c.failed += 1
+            self._lam = None
+            return self._fallback(
+                inp, x0, t0, f"solver failed (kkt {kkt:.2g}, violation {viol:.2g})"
+            )
+        if elapsed > self._deadline_s:
+            c.late += 1
+            return self._fallback(inp, x0, t0, f"late solve ({elapsed * 1e3:.1f} ms)")
+        controls = np.clip(wsol[: NU * self._n].reshape(self._n, NU), self._u_lo, self._u_hi)
+        self._lam = y[nw + 1 : nw + 1 + nw + ng].copy()
+        a = nw + 1 + nw + ng
+        states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
+        plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=controls)
+        self._last = plan
+        converged = kkt <= self._kkt_tol * (1.0 + abs(cost))
+        status = GuidanceStatus.OK if converged else GuidanceStatus.SUBOPTIMAL
+        if converged:
+            c.ok += 1
+        else:
+            c.suboptimal += 1
+        solve_s = self._timer() - t0
+        c.solve_time_s.append(solve_s)
+        return GuidanceOutput(
+            plan=plan,
+            command=command_from_plan(states, controls),
+            status=status,
+            solve_time_s=solve_s,
+            iterations=-1,
+            cost=cost,
+            detail=f"kkt {kkt:.2g}",
+        )
+
+    def cost_of(self, inp: GuidanceInput, controls: FloatArray) -> float:
+        """The cost (Eq. 12 plus the soft-constraint penalties, slacks chosen optimally) of
+        given controls for an input: lets a benchmark compare solvers on the same problem."""
+        cen, hgt, _ = check_input(inp, self._n)
+        pv = self.pack(inp, state_vector(inp.state), cen, hgt)
+        w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1), np.zeros(self._n)])
+        g = np.asarray(self._g_fn(w, pv)).reshape(self._n, -1)
+        w[NU * self._n :] = np.maximum(g.max(axis=1), 0.0)
+        return float(self._f_fn(w, pv))
+
+    # ------------------------------------------------------------------ helpers
+    def _warm_start(self, inp: GuidanceInput) -> FloatArray:
+        """Eq. (39) from the last own plan, else Eq. (38)."""
+        last = self._last
+        if last is not None:
+            steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
+            u = shifted(last.controls, steps) if steps >= 1 else None
+            if u is not None:
+                return u
+        return self.initial_guess(inp.radius_m)
+
+    def _fallback(self, inp: GuidanceInput, x0: FloatArray, t0: float, why: str) -> GuidanceOutput:
+        c = self.counters
+        last = self._last
+        if last is not None:
+            steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
+            u = shifted(last.controls, steps) if steps >= 1 else None
+            if u is not None:
+                c.fallback_shift += 1
+                states = rollout(x0, u, self._p.uav, self._ts, self._integrator)
+                plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=u)
+                dt = self._timer() - t0
+                c.solve_time_s.append(dt)
+                return GuidanceOutput(
+                    plan=plan,
+                    command=command_from_plan(states, u),
+                    status=GuidanceStatus.FALLBACK_SHIFT,
+                    solve_time_s=dt,
+                    detail=f"{why}; last plan shifted {steps} step(s)",
+                )
+        out = self._lvfg.step(inp)
+        dt = self._timer() - t0
+        c.solve_time_s.append(dt)
+        if out.status is GuidanceStatus.NO_ORBIT:
+            c.no_orbit += 1
+            status = GuidanceStatus.NO_ORBIT
+        else:
+            c.fallback_lvfg += 1
+            status = GuidanceStatus.FALLBACK_LVFG
+        self._last = None  # an LVFG plan is not shifted as if it were the NMPC's own
+        return GuidanceOutput(
+            plan=out.plan,
+            command=out.command,
+            status=status,
+            solve_time_s=dt,
+            detail=f"{why}; {out.detail}" if out.detail else f"{why}; LVFG",
+        )

@@ -1,0 +1,219 @@
+"""The NMPC on synthetic orbits: real CasADi solvers, closed loop on the kinematic model."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from companion.datatypes import OrbitLookup
+from companion.guidance import GuidanceError, GuidanceInput, GuidanceStatus, NoFlyZone, PairPlan
+from companion.model import rk4_step, vehicle_state
+from companion.nmpc import Nmpc
+from sim.kinematic import SyntheticOrbitSource, initial_states, run_closed_loop, straight_route
+
+
+def _orbits(n: int, centre=(0.0, 0.0), h=60.0) -> OrbitLookup:
+    return OrbitLookup(np.tile(centre, (n + 1, 1)), np.full(n + 1, h), np.zeros(n + 1), np.ones(n + 1, bool))
+
+
+@pytest.fixture(scope="module")
+def nmpc(params) -> Nmpc:
+    return Nmpc(params, backend="interpreted")
+
+
+@pytest.fixture(scope="module")
+def compiled(params) -> Nmpc:
+    m = Nmpc(params, backend="auto")
+    if m.backend != "codegen":
+        pytest.skip(f"no generated solver: {m.backend_note}")
+    return m
+
+
+def _inp(params, x, t=0.0, pair=None, no_fly=(), orbits=None) -> GuidanceInput:
+    n = params.nmpc.horizon
+    return GuidanceInput(vehicle_state(x, t), orbits or _orbits(n), params.orbit.r_d_m, pair, no_fly)
+
+
+def test_on_orbit_at_the_right_phase_stays_there(params) -> None:
+    route = straight_route(0.0, 20.0)
+    src = SyntheticOrbitSource(60.0)
+    res = run_closed_loop([Nmpc(params, backend="interpreted"), Nmpc(params, backend="interpreted")], route, src, params)
+    rel = res.fine_xyz_m[:, :, :2]
+    r = np.hypot(rel[..., 0], rel[..., 1])
+    assert np.abs(r - params.orbit.r_d_m).max() < 0.5
+    assert np.abs(res.fine_xyz_m[:, :, 2] - 60.0).max() < 0.05
+    ph = np.arctan2(res.states[:, :, 1], res.states[:, :, 0])
+    sep = np.abs(((ph[0] - ph[1]) % (2 * math.pi)) - math.pi)
+    assert np.degrees(sep).max() < 2.0
+    assert all(s == "ok" for s in res.status[0] + res.status[1])
+
+
+def test_converges_onto_a_moving_orbit_from_off_orbit(params) -> None:
+    route = straight_route(5.0, 25.0)
+    src = SyntheticOrbitSource(70.0, offset_xy_m=(10.0, -5.0))
+    x0 = initial_states(np.array([-30.0, 20.0]), 50.0, 30.0, 20.0)
+    res = run_closed_loop([Nmpc(params, backend="interpreted"), Nmpc(params, backend="interpreted")], route, src, params, x0=x0)
+    rel = res.states[:, :, :2] - res.orbit_centre_xy_m[None]
+    err = np.abs(np.hypot(rel[..., 0], rel[..., 1]) - params.orbit.r_d_m)
+    assert err[:, 0].max() > 15.0  # it did start far off
+    assert err[:, -6:].mean() < 6.0
+    assert np.abs(res.states[:, -6:, 2] - 70.0).mean() < 1.0
+
+
+def _head_on(params, r_c: float) -> float:
+    """Two NMPC UAVs on two orbits touching at (r_d, 0), both counter-clockwise, so they
+    meet head-on at the touching point at t = 5 s if nobody gives way. Each gets the other's
+    last plan, as in flight. Returns the smallest 3-D distance seen (50 Hz)."""
+    # the phase term is off (p_d = q_d = 0): only the separation constraint keeps them apart
+    p = dataclasses.replace(params, nmpc=dataclasses.replace(params.nmpc, r_c_m=r_c, p_d=0.0, q_d=0.0))
+    n, ts, r_d, v = p.nmpc.horizon, p.nmpc.ts_s, p.orbit.r_d_m, p.uav.v0_m_s
+    centres = [np.zeros(2), np.array([2 * r_d, 0.0])]
+    th = v / r_d * 5.0
+    xs = [initial_states(centres[0], 60.0, r_d, v, (-th,))[0], initial_states(centres[1], 60.0, r_d, v, (math.pi - th,))[0]]
+    ms = [Nmpc(p, backend="interpreted"), Nmpc(p, backend="interpreted")]
+    plans = [None, None]
+    dmin = np.inf
+    for k in range(24):
+        t = k * ts
+        outs = [ms[i].step(_inp(p, xs[i], t=t, pair=plans[1 - i], orbits=_orbits(n, tuple(centres[i])))) for i in range(2)]
+        plans = [o.plan.as_pair_plan() for o in outs]
+        for _ in range(25):
+            xs = [rk4_step(xs[i], outs[i].plan.controls[0], p.uav, 0.02) for i in range(2)]
+            dmin = min(dmin, float(np.linalg.norm(xs[0][:3] - xs[1][:3])))
+    return dmin
+
+
+def test_separation_holds_head_on(params) -> None:
+    assert _head_on(params, params.nmpc.r_c_m) >= 0.97 * params.nmpc.r_c_m
+
+
+def test_head_on_case_would_collide_without_the_separation_constraint(params) -> None:
+    # the same case with r_c = 1 m passes much closer than r_c: the test above can fail
+    assert _head_on(params, 1.0) < 0.2 * params.nmpc.r_c_m
+
+
+def test_no_fly_zone_is_never_entered(params) -> None:
+    zone = NoFlyZone(45.0, 0.0, 20.0)  # sits on the orbit
+    res = run_closed_loop([Nmpc(params, backend="interpreted"), Nmpc(params, backend="interpreted")], straight_route(0.0, 20.0), SyntheticOrbitSource(60.0), params,
+                          no_fly=(zone,), x0=initial_states(np.zeros(2), 60.0, 45.0, 20.0, (math.pi / 2, -math.pi / 2)))
+    d = np.hypot(res.fine_xyz_m[..., 0] - 45.0, res.fine_xyz_m[..., 1])
+    assert d.min() >= zone.radius_m
+    # and it did get close: the zone shaped the path
+    assert d.min() < zone.radius_m + 15.0
+
+
+def test_codegen_and_interpreted_agree(params, nmpc, compiled) -> None:
+    x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
+    pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))
+    a = compiled.step(_inp(params, x, pair=pair))
+    b = nmpc.step(_inp(params, x, pair=pair))
+    nmpc.reset()
+    assert b.status is GuidanceStatus.OK and a.status is GuidanceStatus.OK
+    np.testing.assert_allclose(a.plan.controls, b.plan.controls, atol=1e-5)
+
+
+def test_solution_matches_tightly_converged_ipopt(params, nmpc) -> None:
+    x = initial_states(np.zeros(2), 50.0, 52.0, 18.0)[0]
+    inp = _inp(params, x)
+    fast = nmpc.step(inp)
+    nmpc.reset()
+    ref = Nmpc(params, solver="ipopt", tol=1e-10, backend="interpreted").step(inp)
+    assert fast.cost == pytest.approx(ref.cost, rel=1e-5)
+    assert nmpc.cost_of(inp, fast.plan.controls) == pytest.approx(fast.cost, rel=1e-6)
+
+
+def test_warm_start_is_the_shifted_plan(params) -> None:
+    m = Nmpc(params, backend="interpreted")
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    out = m.step(_inp(params, x))
+    assert np.allclose(m._warm_start(_inp(params, out.plan.states[1], t=0.5)), np.vstack([out.plan.controls[1:], out.plan.controls[-1:]]))
+    m.reset()
+    assert np.allclose(m._warm_start(_inp(params, x)), m.initial_guess(params.orbit.r_d_m))
+    assert np.allclose(m.initial_guess(45.0)[0], [20.0, 20.0 / 45.0, 0.0])
+
+
+def test_late_solve_falls_back_to_shifted_plan_then_lvfg(params) -> None:
+    clock = {"t": 0.0, "step": 0.0}
+
+    def timer() -> float:
+        clock["t"] += clock["step"]
+        return clock["t"]
+
+    m = Nmpc(params, timer=timer, deadline_s=0.1)
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    first = m.step(_inp(params, x))
+    assert first.status is GuidanceStatus.OK
+    clock["step"] = 1.0  # every timer read now advances 1 s: every solve is late
+    outs = [m.step(_inp(params, first.plan.states[1], t=0.5 * k)) for k in range(1, 8)]
+    kinds = [o.status for o in outs]
+    n = params.nmpc.horizon
+    assert kinds[: n - 1] == [GuidanceStatus.FALLBACK_SHIFT] * (n - 1)
+    assert kinds[n - 1] is GuidanceStatus.FALLBACK_LVFG
+    assert m.counters.late == 7 and m.counters.fallback_shift == n - 1 and m.counters.fallback_lvfg >= 1
+    np.testing.assert_allclose(outs[0].plan.controls[0], first.plan.controls[1])
+
+
+def test_failed_solve_falls_back_and_is_counted(params) -> None:
+    m = Nmpc(params, backend="interpreted")
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    real = m._fn
+
+    class Broken:
+        def call(self, args):  # a solver returning NaN (what a diverged solve gives)
+            out = real.call(args)
+            return [out[0] * np.nan]
+
+    m._fn = Broken()
+    out = m.step(_inp(params, x))
+    assert out.status is GuidanceStatus.FALLBACK_LVFG and m.counters.failed == 1
+    assert np.all(np.isfinite(out.plan.controls))
+
+
+def test_invalid_stage_orbits_are_held_and_none_valid_loiters(params, nmpc) -> None:
+    n = params.nmpc.horizon
+    o = _orbits(n)
+    valid = np.ones(n + 1, bool)
+    valid[3:] = False
+    c = o.centre_xy_m.copy()
+    c[3:] = np.nan
+    part = OrbitLookup(c, np.where(valid, 60.0, np.nan), o.std_m, valid)
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    out = nmpc.step(_inp(params, x, orbits=part))
+    assert out.status is GuidanceStatus.OK and nmpc.counters.orbit_filled >= n - 2
+    none = OrbitLookup(c * np.nan, np.full(n + 1, np.nan), o.std_m, np.zeros(n + 1, bool))
+    nmpc.reset()
+    out = nmpc.step(_inp(params, x, orbits=none))
+    assert out.status is GuidanceStatus.NO_ORBIT
+    nmpc.reset()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        lambda p, n: _inp(p, np.array([np.nan, 0, 60, 0, 0, 20, 0, 0.0])),
+        lambda p, n: GuidanceInput(vehicle_state(np.array([0, 0, 60, 0, 0, 20, 0, 0.0]), 0.0), _orbits(n - 1), 45.0),
+        lambda p, n: GuidanceInput(vehicle_state(np.array([0, 0, 60, 0, 0, 20, 0, 0.0]), 0.0), _orbits(n), -1.0),
+        lambda p, n: _inp(p, np.array([0, 0, 60, 0, 0, 20, 0, 0.0]), no_fly=tuple(NoFlyZone(0, 0, 5) for _ in range(9))),
+    ],
+)
+def test_bad_inputs_are_rejected(params, nmpc, bad) -> None:
+    with pytest.raises(GuidanceError):
+        nmpc.step(bad(params, params.nmpc.horizon))
+
+
+def test_bad_construction_is_rejected(params) -> None:
+    with pytest.raises(ValueError, match="solver"):
+        Nmpc(params, solver="snopt")
+    with pytest.raises(ValueError, match="qpsol"):
+        Nmpc(params, qpsol="cplex")
+    with pytest.raises(ValueError, match="horizon"):
+        Nmpc(params, horizon=0)
+    with pytest.raises(ValueError, match="backend"):
+        Nmpc(params, backend="gpu")
+    with pytest.raises(GuidanceError):
+        NoFlyZone(0.0, 0.0, -3.0)
+    with pytest.raises(GuidanceError):
+        PairPlan(0.0, 0.5, np.zeros((3, 2)))
