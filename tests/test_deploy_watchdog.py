@@ -163,3 +163,63 @@ def test_loop_pets_every_tick_and_stops_petting_when_it_hangs(notify_socket):
     after = recv_all(srv, 0.3)
     assert after == [f"WATCHDOG=1\nSTATUS=tick {k}" for k in range(5, 10)]
     wd.close()
+
+
+def test_the_real_companion_loop_pets_and_stops_when_its_link_hangs(notify_socket, params):
+    """companion.loop.Companion.run wired as `relay-companion run` wires it
+    (on_tick -> Watchdog.tick), on a ManualClock, with the companion tests' fakes at the
+    MAVLink/Zenoh boundary; its MAVLink link dead-locks after 4 ticks."""
+    from companion.adapters import make_adapter
+    from companion.datatypes import VehicleState
+    from companion.loop import Companion
+    from companion.lvfg import Lvfg
+    from tests._companion_peer import ORIGIN
+    from tests.test_companion_loop import FakeBus, FakeLink, Orbits, feed
+
+    srv, path = notify_socket
+    wd = Watchdog.from_environ({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "4000000"})
+    clock = ManualClock(100.0)
+
+    class HangingLink(FakeLink):
+        hang_after = 4
+        hung = threading.Event()
+        release = threading.Event()
+
+        def state(self):
+            if pets[0] >= self.hang_after and not self.release.is_set():
+                self.hung.set()
+                self.release.wait(10.0)
+            return super().state()
+
+    pets = [0]
+    link = HangingLink(clock)
+    link.vs = VehicleState(stamp_s=100.0, x_m=-60.0, y_m=30.0, z_m=70.0, chi_rad=0.0,
+                           gamma_rad=0.0, airspeed_m_s=20.0, mode="GUIDED", armed=True)
+    bus = FakeBus()
+    feed(bus, clock)
+
+    def on_tick(d) -> None:
+        pets[0] += 1
+        wd.tick(f"uav1: {d.text}")
+
+    comp = Companion(params, uav_id="uav1", orbits=Orbits(), guidance=Lvfg(params),
+                     fallback=Lvfg(params), link=link, bus=bus, clock=clock, on_tick=on_tick,
+                     make_adapter=lambda kind: make_adapter(kind, link, params, ORIGIN))
+    stop = threading.Event()
+    th = threading.Thread(target=comp.run, args=(stop,), kwargs={"max_ticks": 8}, daemon=True)
+    wd.ready("uav1: flying")
+    th.start()
+    try:
+        assert link.hung.wait(10.0), "the loop never reached the hang"
+        before = recv_all(srv, 0.3)
+        assert before[0] == "READY=1\nSTATUS=uav1: flying"
+        pets_before = [x for x in before if x.startswith("WATCHDOG=1")]
+        assert len(pets_before) == 4 and all("STATUS=uav1: " in x for x in pets_before)
+        assert recv_all(srv, 0.3) == []  # hung: no pet; systemd restarts after WatchdogSec
+    finally:
+        link.release.set()
+        th.join(10.0)
+        stop.set()
+    after = [x for x in recv_all(srv, 0.3) if x.startswith("WATCHDOG=1")]
+    assert len(after) == 4 and pets[0] == 8  # released: it ticks (and pets) again
+    wd.close()
