@@ -92,13 +92,16 @@ def _faces(g: dict[str, Any]) -> list[list[int]]:
     """Outer rings of every surface (Solid / MultiSurface / CompositeSurface / MultiSolid)."""
     b = g.get("boundaries")
     t = g.get("type")
-    depth = {"MultiSurface": 2, "CompositeSurface": 2, "Solid": 3, "MultiSolid": 4, "CompositeSolid": 4}.get(str(t))
+    # nesting levels above a surface ([outer ring, holes...])
+    depth = {"MultiSurface": 1, "CompositeSurface": 1, "Solid": 2, "MultiSolid": 3, "CompositeSolid": 3}.get(str(t))
     if depth is None or not isinstance(b, list):
         return []
     out: list[list[int]] = []
 
     def walk(x: Any, d: int) -> None:
-        if d == 2:  # a surface: [outer ring, holes...]
+        if not isinstance(x, list):
+            return
+        if d == 0:  # a surface: [outer ring, holes...]
             if x and isinstance(x[0], list):
                 out.append(list(x[0]))
             return
