@@ -7,8 +7,9 @@ line connecting the GCS and the convoy" but does not design it. Here it is a sea
 - the following UAVs' desired orbits along the route (``gcs_bridge.orbit``, one per sample);
 - candidate loiter centres on a grid within ``r_com_max`` of the GCS, at heights from the
   tallest building + ``eps2`` up to ``h_max``;
-- stage 1 (coarse): the fraction of route samples where the candidate centre has LOS and
-  range (``gcs_bridge.feasible.exact_visible``) to the GCS and to the orbit centre;
+- stage 1 (coarse): per route sample, LOS (``gcs_bridge.feasible.exact_visible``) from the
+  candidate centre to the orbit centre, times the share of (relay phase, follower phase)
+  pairs within range of the GCS and of a follower (pure geometry);
 - stage 2 (fine, the best few): the same over points of the relay's own loiter circle and of
   the followers' orbit circles (two followers half an orbit apart), so a point that only
   works from the middle of its circle loses.
@@ -218,12 +219,23 @@ def find_relay_point(umap: Any, gcs_xyz: tuple[float, float, float], orbits: Fol
     cand = cand[vis(umap, g, cand, r_com)]
     if len(cand) == 0:
         raise RelayPointError("no candidate loiter point has LOS to the GCS within range")
-    # stage 1: candidate centre vs orbit centre, every n-th sample
+    # stage 1, every n-th sample: LOS candidate centre - orbit centre (exact), times the share
+    # of (relay phase, follower phase) pairs within range of the GCS and of a follower
     ks = np.flatnonzero(orbits.ok)[:: max(1, srch.coarse_every)]
+    n = srch.circle_points
+    ang = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    ring = np.column_stack([np.cos(ang), np.sin(ang)])  # (n, 2)
+    rel = cand[:, None, :2] + radius * ring[None]  # (N, n, 2) relay circle
+    g_in = np.hypot(rel[..., 0] - g[0], rel[..., 1] - g[1]) ** 2 + (cand[:, None, 2] - g[2]) ** 2 <= r_com**2
     score = np.zeros(len(cand))
     for k in ks:
         src = np.array([orbits.cx[k], orbits.cy[k], orbits.h[k]])
-        score += vis(umap, src, cand, r_com)
+        los = vis(umap, src, cand, r_com)
+        fol = np.array([orbits.cx[k], orbits.cy[k]]) + orbits.r[k] * ring  # (n, 2)
+        d2 = ((rel[:, :, None, :] - fol[None, None]) ** 2).sum(-1) + ((cand[:, 2] - orbits.h[k]) ** 2)[:, None, None]
+        inr = d2 <= r_com**2  # (N, n relay, n follower)
+        pair = inr | np.roll(inr, n // 2, axis=2)
+        score += los * (g_in[:, :, None] & pair).mean(axis=(1, 2))
     score /= max(1, len(ks))
     mid = 0.5 * (g[:2] + orbits.convoy_xy.mean(axis=0))
     order = np.lexsort((np.hypot(cand[:, 0] - mid[0], cand[:, 1] - mid[1]), cand[:, 2], -score))
@@ -286,8 +298,12 @@ def _connected(nodes: list[FloatArray], link: Callable[[FloatArray, FloatArray],
 
 def chain_connectivity(umap: Any, gcs_xyz: tuple[float, float, float], orbits: FollowerOrbits,
                        params: Params, relay: RelayPoint | None, *, midpoint_height_m: float | None = None,
-                       visible: VisibleFn | None = None) -> ChainStats:
-    """Ideal flight: followers on their desired orbits at v0, pi apart; relay on its circle."""
+                       phase_runs: int = 8, visible: VisibleFn | None = None) -> ChainStats:
+    """Ideal flight: followers on their desired orbits at v0, pi apart; relay on its circle.
+
+    The result depends on where on their circles everybody happens to be, so it is the mean
+    over ``phase_runs`` flights with different (fixed, seeded) starting phases.
+    """
     vis = visible or _visible()
     r_com = params.feasible.r_com_max_m
     v0 = params.uav.v0_m_s
@@ -299,24 +315,27 @@ def chain_connectivity(umap: Any, gcs_xyz: tuple[float, float, float], orbits: F
 
     mid_h = midpoint_height_m or (relay.height_m if relay else float(umap.max_height_m) + params.orbit.eps2_m)
     r_l = relay.radius_m if relay else params.orbit.r_d_m
-    res = np.zeros((4, len(orbits.t_s)), dtype=bool)
-    for k, t in enumerate(orbits.t_s):
-        convoy = np.array([*orbits.convoy_xy[k], ant])
-        followers: list[FloatArray] = []
-        if orbits.ok[k]:
-            th = v0 / max(orbits.r[k], 1.0) * t
-            for ph in (th, th + params.mission.desired_separation_rad):
-                followers.append(np.array([orbits.cx[k] + orbits.r[k] * math.cos(ph),
-                                           orbits.cy[k] + orbits.r[k] * math.sin(ph), orbits.h[k]]))
-        phi = v0 / r_l * t
-        res[0, k] = _connected([g, *followers, convoy], link)
-        res[3, k] = any(link(f, convoy) for f in followers)
-        if relay is not None:
-            rp = np.array([relay.x_m + r_l * math.cos(phi), relay.y_m + r_l * math.sin(phi), relay.height_m])
-            res[1, k] = _connected([g, rp, *followers, convoy], link)
-        mxy = 0.5 * (g[:2] + orbits.convoy_xy[k])
-        mp = np.array([mxy[0] + r_l * math.cos(phi), mxy[1] + r_l * math.sin(phi), mid_h])
-        res[2, k] = _connected([g, mp, *followers, convoy], link)
-    frac = res.mean(axis=1)
+    starts = np.random.default_rng(0).uniform(0.0, 2 * math.pi, size=(max(1, phase_runs), 2))
+    starts[0] = 0.0
+    res = np.zeros((len(starts), 4, len(orbits.t_s)), dtype=bool)
+    for run, (th0, phi0) in enumerate(starts):
+        for k, t in enumerate(orbits.t_s):
+            convoy = np.array([*orbits.convoy_xy[k], ant])
+            followers: list[FloatArray] = []
+            if orbits.ok[k]:
+                th = th0 + v0 / max(orbits.r[k], 1.0) * t
+                for ph in (th, th + params.mission.desired_separation_rad):
+                    followers.append(np.array([orbits.cx[k] + orbits.r[k] * math.cos(ph),
+                                               orbits.cy[k] + orbits.r[k] * math.sin(ph), orbits.h[k]]))
+            phi = phi0 + v0 / r_l * t
+            res[run, 0, k] = _connected([g, *followers, convoy], link)
+            res[run, 3, k] = any(link(f, convoy) for f in followers)
+            if relay is not None:
+                rp = np.array([relay.x_m + r_l * math.cos(phi), relay.y_m + r_l * math.sin(phi), relay.height_m])
+                res[run, 1, k] = _connected([g, rp, *followers, convoy], link)
+            mxy = 0.5 * (g[:2] + orbits.convoy_xy[k])
+            mp = np.array([mxy[0] + r_l * math.cos(phi), mxy[1] + r_l * math.sin(phi), mid_h])
+            res[run, 2, k] = _connected([g, mp, *followers, convoy], link)
+    frac = res.mean(axis=(0, 2))
     return ChainStats(len(orbits.t_s), float(frac[1]) if relay else float("nan"), float(frac[0]),
                       float(frac[2]), float(frac[3]))
