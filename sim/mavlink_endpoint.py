@@ -16,7 +16,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from sim.autopilot.core import Vehicle, cmd_from
+from sim.autopilot.core import Vehicle, cmd_from, ip
 
 # Default stream rates (Hz, sim time): what ArduPilot sends a companion with SRx rates of
 # a typical setup (position/attitude 10 Hz) and what PX4 sends on its onboard link.
@@ -203,6 +203,19 @@ class Telemetry:
 
     # --- incoming -------------------------------------------------------------------------------
     def handle(self, msg: Any) -> None:
+        """Handle one message; a malformed one is counted and refused, never a crash."""
+        v = self.v
+        v.reply_to = (msg.get_srcSystem(), msg.get_srcComponent())
+        try:
+            self._handle(msg)
+        except Exception as exc:  # a bad field must not stop the world
+            self.ep.bad_count += 1
+            c = cmd_from(msg)
+            if c is not None:
+                v.ack(c.command, mav.MAV_RESULT_FAILED)
+            v.statustext(mav.MAV_SEVERITY_WARNING, f"bad {msg.get_type()}: {exc}"[:50])
+
+    def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
         target = getattr(msg, "target_system", None)
         if target not in (None, 0, self.v.cfg.system_id):
@@ -225,9 +238,9 @@ class Telemetry:
             c = cmd_from(msg)
             assert c is not None
             if c.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-                self.v.ack(c.command, self.set_interval(int(c.p1), c.p2))
+                self.v.ack(c.command, self.set_interval(ip(c.p1), c.p2))
             elif c.command == mav.MAV_CMD_REQUEST_MESSAGE:
-                self.v.ack(c.command, mav.MAV_RESULT_ACCEPTED if self.send_one(int(c.p1))
+                self.v.ack(c.command, mav.MAV_RESULT_ACCEPTED if self.send_one(ip(c.p1))
                            else mav.MAV_RESULT_FAILED)
             elif c.command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
                 self.v.ack(c.command, mav.MAV_RESULT_ACCEPTED)

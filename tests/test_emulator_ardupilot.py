@@ -383,3 +383,34 @@ def test_heading_vs_course_in_a_crosswind() -> None:
         assert abs(angle_diff_deg(yaw, 0.0)) < 4.0  # the nose points north...
         assert angle_diff_deg(link.cog_deg(), 0.0) > 10.0  # ...and the track drifts east
         link.close()
+
+
+def test_nan_and_garbage_fields_are_refused_not_a_crash(air: Link) -> None:
+    nan = float("nan")
+    assert air.long(mav.MAV_CMD_DO_SET_MODE, nan, nan) == UNSUP  # no custom-mode flag
+    assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, nan) == FAILED
+    assert air.long(mav.MAV_CMD_COMPONENT_ARM_DISARM, nan) == DENIED
+    assert air.long(mav.MAV_CMD_GUIDED_CHANGE_SPEED, nan, 20) == DENIED
+    assert air.long(mav.MAV_CMD_GUIDED_CHANGE_SPEED, 0, nan) == FAILED
+    assert air.long(mav.MAV_CMD_GUIDED_CHANGE_HEADING, nan, 90, 5) == DENIED
+    assert air.long(mav.MAV_CMD_GUIDED_CHANGE_HEADING, 0, nan, 5) == DENIED
+    assert air.long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, nan, 1e5) == FAILED
+    assert air.int_(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, z=nan) == DENIED
+    air.mav.set_attitude_target_send(0, air.sysid, 1, 198, [nan, 0, 0, 0], 0, 0, 0, 0)
+    air.mav.set_attitude_target_send(0, air.sysid, 1, 198, [0, 0, 0, 0], 0, 0, 0, 0)
+    air.pump(1.0)
+    assert air.mode() == GUIDED and air.w.error is None
+    ack = air.last("COMMAND_ACK")
+    assert (ack.target_system, ack.target_component) == (255, 191)  # addressed to the sender
+
+
+def test_set_message_interval_changes_a_stream(air: Link) -> None:
+    msg_id = mav.MAVLINK_MSG_ID_ATTITUDE
+    assert air.long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 25_000) == A  # 40 Hz
+    n = sum(1 for m in air.pump(2.0) if m.get_type() == "ATTITUDE")
+    assert 70 <= n <= 82
+    assert air.long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == A  # off
+    air.pump(0.2)
+    assert not [m for m in air.pump(1.0) if m.get_type() == "ATTITUDE"]
+    assert air.long(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == A
+    assert air.last("AUTOPILOT_VERSION").capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2

@@ -19,6 +19,7 @@ from sim.autopilot.core import (
     clamp_airspeed,
     cmd_from,
     euler_from_quaternion,
+    ip,
 )
 from sim.autopilot.loops import Demand, clip, wrap_pi
 from sim.fdm import FdmState
@@ -146,8 +147,8 @@ class ArduPlane:
     def command(self, v: Vehicle, c: Cmd) -> int:
         cmd = c.command
         if cmd == mav.MAV_CMD_DO_SET_MODE:
-            if int(c.p1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return self.set_mode_checked(v, int(c.p2))
+            if ip(c.p1, 0) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return self.set_mode_checked(v, ip(c.p2))
             return UNSUPPORTED
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             return self.arm_disarm(v, c)
@@ -161,10 +162,10 @@ class ArduPlane:
         if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
             return self.set_mode_checked(v, LOITER)
         if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
-            if int(c.p1) not in (0, 1) or not (v.params["AIRSPEED_MIN"] <= c.p2
+            if ip(c.p1) not in (0, 1) or not (v.params["AIRSPEED_MIN"] <= c.p2
                                                <= v.params["AIRSPEED_MAX"]):
                 return FAILED
-            if int(c.p1) == 0:
+            if ip(c.p1) == 0:
                 v.params["AIRSPEED_CRUISE"] = float(c.p2)
             return ACCEPTED
         if cmd == mav.MAV_CMD_GUIDED_CHANGE_SPEED:
@@ -178,7 +179,7 @@ class ArduPlane:
         return UNSUPPORTED
 
     def arm_disarm(self, v: Vehicle, c: Cmd) -> int:
-        force = int(round(c.p2)) == FORCE_MAGIC
+        force = ip(round(c.p2) if math.isfinite(c.p2) else c.p2) == FORCE_MAGIC
         if c.p1 == 1.0:
             if v.armed:
                 return ACCEPTED
@@ -202,7 +203,7 @@ class ArduPlane:
     def change_speed(self, v: Vehicle, c: Cmd) -> int:
         if v.mode != GUIDED:
             return FAILED
-        if int(c.p1) != mav.SPEED_TYPE_AIRSPEED:
+        if ip(c.p1) != mav.SPEED_TYPE_AIRSPEED:
             return DENIED
         if not (math.isfinite(c.p2) and v.params["AIRSPEED_MIN"] <= c.p2
                 <= v.params["AIRSPEED_MAX"]):
@@ -234,7 +235,7 @@ class ArduPlane:
             return FAILED
         if not (math.isfinite(c.p2) and 0.0 <= c.p2 < 360.0):
             return DENIED
-        kind = int(c.p1) if math.isfinite(c.p1) else -1
+        kind = ip(c.p1)
         if kind == mav.HEADING_TYPE_DEFAULT:
             self.g.heading_target = None
             return ACCEPTED
@@ -251,7 +252,7 @@ class ArduPlane:
         lat, lon = c.x * 1e-7, c.y * 1e-7
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0) or (c.x == 0 and c.y == 0):
             return DENIED
-        if not (int(c.p2) & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE) and v.mode != GUIDED:
+        if not (ip(c.p2, 0) & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE) and v.mode != GUIDED:
             return FAILED
         st = v.state()
         if math.isfinite(c.z):

@@ -150,6 +150,7 @@ class Vehicle:
         self.outbox: deque[tuple[str, dict[str, Any]]] = deque()  # (message name, fields)
         self.last_setpoint_s = -1e9  # offboard/companion setpoint stream (PX4)
         self.last_gcs_heartbeat_s = -1e9
+        self.reply_to = (0, 0)  # (system, component) of the message being handled
         self.loiter: LoiterTarget | None = None
         self.takeoff_alt_m = 50.0
         self.launched_s = -1e9
@@ -191,7 +192,8 @@ class Vehicle:
         self.outbox.append((name, fields))
 
     def ack(self, command: int, result: int) -> None:
-        self.send("COMMAND_ACK", command=command, result=result)
+        self.send("COMMAND_ACK", command=command, result=result,
+                  target_system=self.reply_to[0], target_component=self.reply_to[1])
 
     def statustext(self, severity: int, text: str) -> None:
         self.send("STATUSTEXT", severity=severity, text=text[:50].encode())
@@ -319,6 +321,11 @@ class Cmd:
     z: float
     frame: int
     is_int: bool
+
+
+def ip(x: float, default: int = -1) -> int:
+    """A command parameter as an int; NaN, inf or absurd values give ``default``."""
+    return int(x) if math.isfinite(x) and abs(x) < 2.0**31 else default
 
 
 def cmd_from(msg: Any) -> Cmd | None:

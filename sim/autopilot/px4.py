@@ -19,6 +19,7 @@ from sim.autopilot.core import (
     clamp_airspeed,
     cmd_from,
     euler_from_quaternion,
+    ip,
 )
 from sim.autopilot.loops import Demand, clip, wrap_pi
 from sim.fdm import FdmState
@@ -167,11 +168,11 @@ class Px4:
     def command(self, v: Vehicle, c: Cmd) -> int:
         cmd = c.command
         if cmd == mav.MAV_CMD_DO_SET_MODE:
-            if not int(c.p1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not ip(c.p1, 0) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return DENIED
-            return self.try_mode(v, px4_mode(int(c.p2), int(c.p3)))
+            return self.try_mode(v, px4_mode(ip(c.p2), ip(c.p3)))
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(round(c.p2)) == 21196
+            force = ip(round(c.p2) if math.isfinite(c.p2) else c.p2) == 21196
             if c.p1 == 1.0:
                 if not v.armed and not v.booted() and not force:
                     v.statustext(mav.MAV_SEVERITY_CRITICAL, "Arming denied: system not ready")
