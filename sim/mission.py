@@ -66,6 +66,8 @@ class MissionConfig:
     progress: bool = True
     extra_companion_args: tuple[str, ...] = ()
     startup_timeout_s: float = 90.0
+    monitor_shot: Path | None = None  # PNG of the operator monitor taken mid-mission
+    shot_at_s: float | None = None  # mission time of the picture (default: 60% through)
     # the world's pace until every process is up: slow, so that the few wall seconds the
     # processes take to start cost little simulator time
     startup_speedup: float = 0.5  # (the companions tick on wall time below ~0.3x)
@@ -211,6 +213,18 @@ def _progress_line(hub: Hub, truth: TruthTail, t0: float, dur: float,
     per, both = truth.out_counts()
     parts.append(f"out-of-comm {'/'.join(map(str, per))} ({both})")
     return "  ".join(parts)
+
+
+def _start_shot(cfg: MissionConfig, url: str) -> Any:
+    """The monitor picture, in a thread; False (and a note) when it cannot be taken."""
+    from sim.mission_shot import ShotThread, available
+
+    why = available()
+    if why is not None:
+        _say(cfg, f"no monitor picture: {why}")
+        return False
+    assert cfg.monitor_shot is not None
+    return ShotThread(url, cfg.monitor_shot)
 
 
 def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | None = None
@@ -370,9 +384,14 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             wall_run0 = time.monotonic()
             sim_run0 = hub.sim_t
             last_print = 0.0
+            shot: Any = None
+            shot_at = t0 + (cfg.shot_at_s if cfg.shot_at_s is not None else 0.6 * dur)
             while hub.sim_t < t0 + dur + 0.5:
                 kids.check()
                 truth.poll()
+                if (cfg.monitor_shot is not None and shot is None and run.monitor_url
+                        and hub.sim_t >= shot_at):
+                    shot = _start_shot(cfg, run.monitor_url)
                 if cfg.relay and run.relay_point is None and relay_json.is_file():
                     with contextlib.suppress(ValueError, OSError, KeyError):
                         rp = json.loads(relay_json.read_text())["relay_point"]
@@ -386,6 +405,12 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                     _say(cfg, _progress_line(hub, truth, t0, dur, wall_run0, sim_run0))
                 time.sleep(0.05)
             run.sim_rate = (hub.sim_t - sim_run0) / max(time.monotonic() - wall_run0, 1e-6)
+            if shot is not None and shot is not False:
+                shot.join()
+                if shot.error:
+                    _say(cfg, f"monitor picture failed: {shot.error}")
+                else:
+                    _say(cfg, f"monitor picture: {cfg.monitor_shot}")
             run.statuses = {n: hub.status_of(n) or {} for n, _ in FOLLOWERS}
             if rp_child is not None and rp_child.alive() and run.relay_point is None:
                 _say(cfg, "relay point still computing at the end; relay UAV stayed home")

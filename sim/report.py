@@ -205,13 +205,8 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         files[f"tlog {k}"] = str(pth.relative_to(out))
     if plots:
         files.update(_plots(result, umap, run, out / "plots"))
-    cfg = run.config
     doc = {
-        "run": {"case": cfg.case, "guidance": cfg.guidance, "personality": cfg.personality,
-                "wind": cfg.wind, "speedup": cfg.speedup, "duration_s": run.duration_s,
-                "t0_sim_s": run.t0_sim_s, "ts_s": run.params.nmpc.ts_s, "wall_s": run.wall_s,
-                "sim_rate": run.sim_rate, "monitor_url": run.monitor_url,
-                "table": str(cfg.table_path)},
+        "run": _run_doc(run),
         "metrics": metrics,
         "companions": run.summaries,
         "relay_point": run.relay_point,
@@ -219,6 +214,30 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
     }
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc))
+    return doc
+
+
+def _run_doc(run: MissionRun) -> dict[str, Any]:
+    cfg = run.config
+    return {"case": cfg.case, "guidance": cfg.guidance, "personality": cfg.personality,
+            "wind": cfg.wind, "speedup": cfg.speedup, "duration_s": run.duration_s,
+            "t0_sim_s": run.t0_sim_s, "ts_s": run.params.nmpc.ts_s, "wall_s": run.wall_s,
+            "sim_rate": run.sim_rate, "monitor_url": run.monitor_url,
+            "table": str(cfg.table_path)}
+
+
+def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:
+    """When the metrics or plots cannot be made: the ground-truth out-of-communication
+    counts, the run facts and the files, and the reason the rest is missing."""
+    out = run.config.out_dir
+    per, both = run.truth.out_counts()
+    files = {f"log {k}": str(p.relative_to(out)) for k, p in run.logs.items()}
+    files.update({f"tlog {k}": str(p.relative_to(out)) for k, p in run.tlogs.items()})
+    doc = {"run": _run_doc(run), "metrics": {"out_of_comm": [*per, both]},
+           "missing": why, "companions": run.summaries, "relay_point": run.relay_point,
+           "files": files}
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    (out / "report.md").write_text(markdown(doc) + f"\nNot in this report: {why}\n")
     return doc
 
 

@@ -87,6 +87,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-monitor", action="store_true", help="do not serve the operator monitor")
     p.add_argument("--monitor-port", type=int, default=0, help="monitor HTTP port (0: free)")
     p.add_argument("--no-plots", action="store_true", help="skip the plots in the report")
+    p.add_argument("--monitor-shot", default=None, metavar="PNG",
+                   help="save a picture of the operator monitor mid-mission (needs chromium)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -110,7 +112,8 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         out_dir=out, params_path=params_path, wind=args.wind,
         speedup=1.0 if args.realtime else args.speedup, duration_s=args.duration,
         gcs_xyz=args.gcs, relay=not args.no_relay, monitor=not args.no_monitor,
-        monitor_port=args.monitor_port, progress=not args.quiet)
+        monitor_port=args.monitor_port, progress=not args.quiet,
+        monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None)
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -138,7 +141,14 @@ def fly_one(cfg: Any, plots: bool) -> dict[str, Any]:
 
     run = run_mission(cfg)
     t = time.monotonic()
-    doc = write_report(run, plots=plots)
+    try:
+        doc = write_report(run, plots=plots)
+    except Exception as exc:  # the flight happened: keep what we have, say what is missing
+        from sim.report import write_minimal_report
+
+        print(f"relay-sim mission: full report failed ({exc.__class__.__name__}: {exc}); "
+              "writing the ground-truth figures only", file=sys.stderr)
+        doc = write_minimal_report(run, f"{exc.__class__.__name__}: {exc}")
     doc["run"]["report_s"] = time.monotonic() - t
     return doc
 
