@@ -44,7 +44,7 @@ board-check: $(STAMP)
 	CONVOY_BOARD_CHECK=1 $(PY) -m pytest -q -p no:cacheprovider tests/test_board_install_venv.py tests/test_board_install_isolation.py
 	@d=$$(mktemp -d) && $(PY) -m pip download -q --only-binary=:all: --python-version 3.11 --implementation cp \
 	  --platform manylinux_2_28_aarch64 --platform manylinux2014_aarch64 -c constraints.txt -d $$d \
-	  numpy scipy casadi pymavlink eclipse-zenoh && ls $$d && rm -rf $$d && echo ">> aarch64 wheels: all found"
+	  numpy scipy casadi pymavlink eclipse-zenoh pyserial && ls $$d && rm -rf $$d && echo ">> aarch64 wheels: all found"
 
 demo: $(STAMP)
 	$(VENV)/bin/relay-sim demo

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import socket
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -54,7 +54,7 @@ class StandInAutopilot:
 
     def __init__(self, kind: str = "ardupilot", params: dict[str, float] | None = None,
                  version: tuple[int, int, int] = (4, 6, 0), vehicle_type: int | None = None,
-                 answer_version: bool = True) -> None:
+                 answer_version: bool = True, pty: bool = False) -> None:
         import threading
 
         from pymavlink import mavutil
@@ -67,14 +67,22 @@ class StandInAutopilot:
         self.version = version
         self.vehicle_type = self.m.MAV_TYPE_FIXED_WING if vehicle_type is None else vehicle_type
         self.answer_version = answer_version
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=1,
-                                               source_component=1, dialect="ardupilotmega")
+        self.serial_path = ""
+        if pty:  # a pseudo-terminal: the companion opens the slave side like a UART
+            self.conn: Any = _PtyConn(self.m)
+            self.serial_path = self.conn.slave_path
+        else:
+            self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}",
+                                                   source_system=1, source_component=1,
+                                                   dialect="ardupilotmega")
         self._stop = threading.Event()
         self._th = threading.Thread(target=self._run, daemon=True)
         self.requests: list[str] = []
 
     @property
     def url(self) -> str:
+        if self.serial_path:
+            return f"{self.serial_path},57600"
         return f"udpout:127.0.0.1:{self.port}"
 
     def __enter__(self) -> StandInAutopilot:
@@ -116,3 +124,49 @@ class StandInAutopilot:
                     self.conn.mav.autopilot_version_send(0, sw, 0, 0, 0, b"\0" * 8, b"\0" * 8,
                                                          b"\0" * 8, 0, 0, 0)
                 self.conn.mav.command_ack_send(msg.command, m.MAV_RESULT_ACCEPTED)
+
+
+class _PtyConn:
+    """The autopilot's end of a pseudo-terminal pair, speaking MAVLink with pymavlink's codec
+    (the companion's end is the slave device, opened through pyserial like /dev/serial0)."""
+
+    def __init__(self, mavlink: Any) -> None:
+        import collections
+        import os
+        import tty
+
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no line discipline before pyserial opens it
+        self.slave_path = os.ttyname(self._slave)
+        self.mav = mavlink.MAVLink(self, srcSystem=1, srcComponent=1)
+        self._queue: collections.deque[Any] = collections.deque()
+        self.clients: set[int] = set()
+
+    def write(self, buf: bytes) -> None:
+        import os
+
+        os.write(self.master, bytes(buf))
+
+    def recv_match(self, blocking: bool = True, timeout: float = 0.05) -> Any:
+        import os
+        import select
+
+        if not self._queue:
+            ready, _, _ = select.select([self.master], [], [], timeout if blocking else 0)
+            if ready:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    return None
+                for msg in self.mav.parse_buffer(data) or []:
+                    self._queue.append(msg)
+                    self.clients.add(1)
+        return self._queue.popleft() if self._queue else None
+
+    def close(self) -> None:
+        import contextlib
+        import os
+
+        for fd in (self.master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)

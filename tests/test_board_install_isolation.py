@@ -24,8 +24,8 @@ REFUSED = [
 ]
 # Top-level third-party modules the board install brings (base deps and their deps).
 # (swig_runtime_data5 is the pseudo-module casadi's SWIG wrapper registers.)
-BOARD = ["numpy", "scipy", "casadi", "pymavlink", "zenoh", "fastcrc", "lxml", "companion",
-         "swig_runtime_data5"]
+BOARD = ["numpy", "scipy", "casadi", "pymavlink", "zenoh", "fastcrc", "lxml", "serial",
+         "companion", "swig_runtime_data5"]
 
 PROBE = textwrap.dedent(
     """
@@ -109,4 +109,5 @@ def test_board_dependencies_are_exactly_the_base_install():
 
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     names = sorted(d.split(">")[0].split("=")[0].split("<")[0].strip().lower() for d in deps)
-    assert names == ["casadi", "eclipse-zenoh", "numpy", "pymavlink", "scipy"]
+    # pyserial: pymavlink's serial links (the UART to TELEM2) import it.
+    assert names == ["casadi", "eclipse-zenoh", "numpy", "pymavlink", "pyserial", "scipy"]

@@ -2,7 +2,7 @@
 package only, no extras), then check what pip installed and that every companion module
 imports there and the board commands run.
 
-It needs PyPI (or pip's cache) for the five board wheels and their two dependencies and
+It needs PyPI (or pip's cache) for the six board packages and their two dependencies and
 takes 30-70 s on the shared 2-core box (mostly unpacking casadi), over the area's test budget,
 so it runs under ``make board-check`` (CONVOY_BOARD_CHECK=1), not in ``make test``; the fast
 meta_path check in test_board_install_isolation.py runs in ``make test``.
@@ -33,7 +33,7 @@ GROUND_AND_SIM = {
 }
 ALLOWED = {
     "convoy-relay", "numpy", "scipy", "casadi", "pymavlink", "eclipse-zenoh", "fastcrc",
-    "lxml", "pip", "setuptools",
+    "lxml", "pyserial", "pip", "setuptools",
 }
 
 
@@ -70,7 +70,8 @@ def test_pip_list_has_board_deps_only(board_venv):
                          capture_output=True, text=True, timeout=120, check=True)
     names = {d["name"].lower().replace("_", "-") for d in json.loads(res.stdout)}
     assert not names & GROUND_AND_SIM, f"ground/sim packages in the board venv: {names & GROUND_AND_SIM}"
-    assert {"numpy", "scipy", "casadi", "pymavlink", "eclipse-zenoh", "convoy-relay"} <= names
+    assert {"numpy", "scipy", "casadi", "pymavlink", "eclipse-zenoh", "pyserial",
+            "convoy-relay"} <= names
     assert names <= ALLOWED, f"unexpected packages in the board venv: {sorted(names - ALLOWED)}"
 
 

@@ -223,3 +223,16 @@ def test_solver_that_raises_or_returns_garbage_is_red_not_a_crash(params, monkey
     monkeypatch.setattr(nmpc_mod.Nmpc, "__init__", unbuildable)
     c = check_solver(params, None, ticks=3)
     assert c.verdict == "FAIL" and "could not be built" in c.detail and "no space left" in c.detail
+
+
+def test_serial_link_through_a_pseudo_terminal(capsys, good_table, zenoh_peer):
+    """The board's wiring path: RELAY_MAVLINK=/dev/...,BAUD opened through pyserial (a pty
+    stands in for the UART to TELEM2)."""
+    with StandInAutopilot(pty=True) as ap:
+        assert ap.url.startswith("/dev/pts/") and ap.url.endswith(",57600")
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 0 and v == ALL_PASS, out
+    assert "GUIDED_TIMEOUT 3 s" in out
+    rc, v, out = preflight(capsys, table=good_table, mavlink="/dev/ttyNOPE9,57600",
+                           connect=zenoh_peer)
+    assert rc == 1 and v["autopilot"] == "FAIL" and "cannot open /dev/ttyNOPE9,57600" in out
