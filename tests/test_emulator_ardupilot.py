@@ -414,3 +414,18 @@ def test_set_message_interval_changes_a_stream(air: Link) -> None:
     assert not [m for m in air.pump(1.0) if m.get_type() == "ATTITUDE"]
     assert air.long(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == A
     assert air.last("AUTOPILOT_VERSION").capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+
+
+def test_boot_mode_reset_quirk() -> None:
+    with World([_cfg(boot_delay_s=6.0, boot_mode_reset_s=4.0)], speedup=None) as w:
+        link = Link(w)
+        link.pump(1.0)
+        assert link.set_mode(LOITER) == A
+        link.pump(1.5)
+        assert link.mode() == LOITER
+        link.pump(3.0)
+        assert link.mode() == MANUAL  # replaced when the boot finished
+        assert link.set_mode(LOITER) == A
+        link.pump(2.0)
+        assert link.mode() == LOITER  # after it, modes stick
+        link.close()

@@ -52,6 +52,7 @@ class VehicleConfig:
     wind: Wind = field(default_factory=Wind)
     params: dict[str, float] = field(default_factory=dict)
     seed: int = 0
+    boot_mode_reset_s: float = 0.0  # ArduPlane quirk: a mode set before this is replaced
 
     def __post_init__(self) -> None:
         if self.personality not in ("ardupilot", "px4"):
@@ -66,6 +67,9 @@ class VehicleConfig:
                 raise VehicleConfigError(f"{name} {port!r} must be -1, 0 or a port number")
         if self.start not in ("ground", "air"):
             raise VehicleConfigError(f"start {self.start!r} must be 'ground' or 'air'")
+        if not (0.0 <= self.boot_mode_reset_s <= 600.0):
+            raise VehicleConfigError(
+                f"boot mode reset {self.boot_mode_reset_s!r} s must be in 0..600")
         if not (0.0 <= self.boot_delay_s <= 600.0):
             raise VehicleConfigError(f"boot delay {self.boot_delay_s!r} s must be in 0..600")
         if not (10.0 <= self.start_alt_m <= 2000.0):
@@ -151,6 +155,7 @@ class Vehicle:
         self.last_setpoint_s = -1e9  # offboard/companion setpoint stream (PX4)
         self.last_gcs_heartbeat_s = -1e9
         self.reply_to = (0, 0)  # (system, component) of the message being handled
+        self._early_mode = False
         self.loiter: LoiterTarget | None = None
         self.takeoff_alt_m = 50.0
         self.launched_s = -1e9
@@ -230,6 +235,8 @@ class Vehicle:
 
     # --- modes and arming ------------------------------------------------------------------------
     def set_mode(self, mode: int) -> None:
+        if self.t_s < self.cfg.boot_mode_reset_s:
+            self._early_mode = True
         old = self.mode
         self.mode = mode
         self.mode_since_s = self.t_s
@@ -279,6 +286,11 @@ class Vehicle:
 
     def step(self, t_s: float, dt_s: float) -> None:
         self.t_s = t_s
+        if self._early_mode and t_s >= self.cfg.boot_mode_reset_s:
+            # as real ArduPlane can: a mode set in the first seconds after boot is replaced
+            # by the initial mode when the boot finishes
+            self._early_mode = False
+            self.set_mode(self.p.initial_mode())
         if not self.flying:
             self._state = None
             if self.armed and self.p.ready_to_launch(self):

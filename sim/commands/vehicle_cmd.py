@@ -75,6 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--boot-delay", type=float, default=20.0,
                    help="arming refused this many sim seconds after boot (default 20, as "
                         "real ArduPlane)")
+    p.add_argument("--boot-mode-reset", type=float, default=0.0,
+                   help="ArduPlane quirk: a mode set before this many seconds after boot is "
+                        "replaced by MANUAL then (default 0: off)")
     p.add_argument("--start", choices=["ground", "air"], default="ground",
                    help="'air' starts armed and flying in GUIDED (ArduPlane) / AUTO.LOITER (PX4)")
     p.add_argument("--start-alt", type=float, default=100.0, help="air start height above home")
@@ -107,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         cfgs = [VehicleConfig(
             personality=args.personality, instance=args.instance + k,
             udp_port=args.udp_port, tcp_port=args.tcp_port, home=args.home,
-            boot_delay_s=args.boot_delay, start=args.start, start_alt_m=args.start_alt,
+            boot_delay_s=args.boot_delay, boot_mode_reset_s=args.boot_mode_reset,
+            start=args.start, start_alt_m=args.start_alt,
             start_offset_ne_m=(0.0, 150.0 * k), wind=args.wind, params=dict(args.param))
             for k in range(args.count)]
         zopts = options_from_args(args) if (args.connect or args.listen or args.zenoh_config) \
