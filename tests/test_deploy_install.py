@@ -171,3 +171,21 @@ def test_execstart_parses_with_the_real_run_command(tmp_path):
     assert args.mavlink == "/dev/serial0,921600" and args.log == "-"
     assert args.zenoh_config == "/etc/convoy-relay/zenoh.json5"
     assert args.pair_id == "uav2" and args.clock == "telemetry"
+
+
+def test_execstartpre_refuses_an_empty_map_hash(tmp_path):
+    """Run the unit's ExecStartPre as systemd would ($$ -> $) with and without a map hash."""
+    import os
+    import shlex
+
+    assert install(tmp_path) == 0
+    unit = read_unit((tmp_path / "etc/systemd/system/relay-companion.service").read_text())
+    argv = [w.replace("$$", "$") for w in shlex.split(unit["Service"]["ExecStartPre"])]
+    assert argv[:2] == ["/bin/sh", "-c"]
+    env = {k: v for k, v in os.environ.items() if k != "RELAY_MAP_HASH"}
+    empty = subprocess.run(argv, env={**env, "RELAY_MAP_HASH": ""}, capture_output=True,
+                           text=True, timeout=30)
+    assert empty.returncode == 1 and "set RELAY_MAP_HASH in /etc/convoy-relay/companion.env" in empty.stderr
+    ok = subprocess.run(argv, env={**env, "RELAY_MAP_HASH": "a" * 64}, capture_output=True,
+                        timeout=30)
+    assert ok.returncode == 0

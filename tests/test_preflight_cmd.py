@@ -236,3 +236,21 @@ def test_serial_link_through_a_pseudo_terminal(capsys, good_table, zenoh_peer):
     rc, v, out = preflight(capsys, table=good_table, mavlink="/dev/ttyNOPE9,57600",
                            connect=zenoh_peer)
     assert rc == 1 and v["autopilot"] == "FAIL" and "cannot open /dev/ttyNOPE9,57600" in out
+
+
+def test_px4_integer_parameters_are_sent_as_their_bytes():
+    """PX4 puts an INT32 parameter's bytes in PARAM_VALUE's float; ArduPilot casts it."""
+    import struct
+
+    from pymavlink import mavutil
+
+    from companion.preflight import param_as_float
+
+    m = mavutil.mavlink
+    as_float = struct.unpack("<f", struct.pack("<i", 7))[0]
+    px4 = m.MAVLink_param_value_message(b"COM_OBL_RC_ACT", as_float, m.MAV_PARAM_TYPE_INT32, 1, 0)
+    assert param_as_float(px4, "px4") == 7.0
+    ap = m.MAVLink_param_value_message(b"SYSID_THISMAV", 7.0, m.MAV_PARAM_TYPE_INT32, 1, 0)
+    assert param_as_float(ap, "ardupilot") == 7.0
+    real = m.MAVLink_param_value_message(b"COM_OF_LOSS_T", 1.5, m.MAV_PARAM_TYPE_REAL32, 1, 0)
+    assert param_as_float(real, "px4") == 1.5
