@@ -191,3 +191,20 @@ def test_monitor_checks_in_area_and_leaving_with_its_own_los():
     assert st.snapshot()["uavs"][1]["in_area_los"] is False
     clock.advance(10.0)
     assert st.snapshot()["uavs"][0]["in_area_los"] is None  # stale: no verdict
+
+
+def test_chain_what_if_with_the_published_relay_point():
+    clock = ManualClock()
+    st = MonitorState(clock, gcs_xyz=(0.0, 0.0, 10.0), link=_range_only)
+    st.on_track(track(1, 500.0, 0.0))
+    st.on_status(KEY.format("u1"), status("u1", 1, position_m=(480.0, 0.0, 60.0)))
+    assert "with_relay_point" not in st.snapshot()["chain"]
+    st.on_relay_point(encode_relay_point(RelayPoint(250.0, 0.0, 60.0, 45.0, 0.9, (0.0, 0.0, 10.0))))
+    ch = st.snapshot()["chain"]
+    assert ch["state"] == "broken" and ch["with_relay_point"] == "connected"
+    st.on_relay_point(encode_relay_point(RelayPoint(-250.0, 0.0, 60.0, 45.0, 0.9, (0.0, 0.0, 10.0))))
+    assert st.snapshot()["chain"]["with_relay_point"] == "broken"
+    # once a relay UAV reports from there, the real chain is connected and no what-if is shown
+    st.on_status(KEY.format("relay"), status("relay", 1, position_m=(250.0, 0.0, 60.0)))
+    ch = st.snapshot()["chain"]
+    assert ch["state"] == "connected" and "with_relay_point" not in ch

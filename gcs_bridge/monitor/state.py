@@ -163,6 +163,26 @@ class MonitorState:
             if s is not None and s.position_m is not None and now - u.status_rx_s <= self.stale_s:
                 nodes[uid] = s.position_m
         nodes["convoy"] = (c.x_m, c.y_m, self.convoy_antenna_m)
+        path, links = self._search(nodes)
+        ok = bool(path)
+        stale_uavs = [uid for uid in self.uavs if uid not in nodes]
+        why = "" if ok else "no LOS/range path from the GCS to the convoy"
+        if not ok and stale_uavs:
+            why += f" (stale or unplaced: {', '.join(sorted(stale_uavs))})"
+        out: dict[str, Any] = {"state": "connected" if ok else "broken", "why": why, "path": path,
+                               "links": links}
+        rp = self.relay_point
+        if not ok and rp is not None and now - self.relay_rx_s <= 10 * self.stale_s:
+            # what-if: a relay UAV at the published loiter point (it may fly there unreported)
+            alt = dict(nodes)
+            alt["relay point"] = (float(rp["x_m"]), float(rp["y_m"]), float(rp["height_m"]))
+            alt["convoy"] = alt.pop("convoy")
+            out["with_relay_point"] = "connected" if self._search(alt)[0] else "broken"
+        return out
+
+    def _search(self, nodes: dict[str, tuple[float, float, float]]) -> tuple[list[str], list[list[str]]]:
+        """Breadth-first GCS -> convoy over the usable links: (path or [], links)."""
+        assert self.link is not None
         names = list(nodes)
         links: list[list[str]] = []
         adj: dict[str, list[str]] = {n: [] for n in names}
@@ -187,12 +207,7 @@ class MonitorState:
                 path.append(k)
                 k = prev[k]
             path.reverse()
-        ok = bool(path)
-        stale_uavs = [uid for uid in self.uavs if uid not in nodes]
-        why = "" if ok else "no LOS/range path from the GCS to the convoy"
-        if not ok and stale_uavs:
-            why += f" (stale or unplaced: {', '.join(sorted(stale_uavs))})"
-        return {"state": "connected" if ok else "broken", "why": why, "path": path, "links": links}
+        return path, links
 
     def _los_check(self, u: UavView, now: float) -> tuple[bool | None, bool | None]:
         """The monitor's own ground-truth check of a UAV: (in area now, leaves in horizon).

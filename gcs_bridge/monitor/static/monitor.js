@@ -200,7 +200,8 @@
     ch.className = "badge big " + s.chain.state;
     ch.textContent = s.chain.state;
     document.getElementById("chainpath").textContent =
-      s.chain.path.length ? s.chain.path.join(" \u2192 ") : s.chain.why;
+      (s.chain.path.length ? s.chain.path.join(" \u2192 ") : s.chain.why) +
+      (s.chain.with_relay_point ? " \u00b7 with a relay UAV at the published relay point: " + s.chain.with_relay_point : "");
     const cv = document.getElementById("convoy");
     if (!s.track) cv.innerHTML = "no track yet";
     else {
