@@ -170,3 +170,27 @@ class _PtyConn:
         for fd in (self.master, self._slave):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+
+def read_env_file(path: Path) -> dict[str, str]:
+    """KEY=VALUE lines of an EnvironmentFile (comments and blanks skipped)."""
+    return dict(ln.split("=", 1) for ln in path.read_text().splitlines()
+                if ln.strip() and not ln.lstrip().startswith("#"))
+
+
+def expand_exec(line: str, env: dict[str, str]) -> list[str]:
+    """An Exec*= command line as systemd expands it: ``${VAR}`` is one word, ``$VAR`` is
+    split on white space (an empty one gives no word)."""
+    import re
+    import shlex
+
+    words: list[str] = []
+    for w in shlex.split(line):
+        m = re.fullmatch(r"\$\{([A-Z_]+)\}", w)
+        if m:
+            words.append(env[m.group(1)])
+        elif re.fullmatch(r"\$[A-Z_]+", w):
+            words.extend(env[w[1:]].split())
+        else:
+            words.append(w)
+    return words

@@ -14,6 +14,7 @@ import pytest
 from companion import deploy
 from companion.cli import main
 from companion.params import load_default_params
+from tests.deploy_support import expand_exec, read_env_file
 
 BIN = sys.executable  # any absolute executable stands in for relay-companion
 
@@ -139,28 +140,15 @@ def test_execstart_parses_with_the_real_run_command(tmp_path):
     """The unit's command line, expanded with the env file as systemd does, is accepted by
     `relay-companion run`'s own argument parser (catches option names drifting apart)."""
     import argparse
-    import shlex
 
     from companion.commands import run_cmd
 
     assert install(tmp_path) == 0
     unit = read_unit((tmp_path / "etc/systemd/system/relay-companion.service").read_text())
-    env = dict(
-        ln.split("=", 1)
-        for ln in (tmp_path / "etc/convoy-relay/companion.env").read_text().splitlines()
-        if ln and not ln.startswith("#")
-    )
+    env = read_env_file(tmp_path / "etc/convoy-relay/companion.env")
     env["RELAY_MAP_HASH"] = "a" * 64
     env["RELAY_RUN_ARGS"] = "--pair-id uav2 --clock telemetry"
-    words: list[str] = []
-    for w in shlex.split(unit["Service"]["ExecStart"]):
-        m = re.fullmatch(r"\$\{([A-Z_]+)\}", w)
-        if m:
-            words.append(env[m.group(1)])  # ${VAR}: exactly one word
-        elif w.startswith("$"):
-            words.extend(env[w[1:]].split())  # $VAR: split on white space
-        else:
-            words.append(w)
+    words = expand_exec(unit["Service"]["ExecStart"], env)
     assert words[:2] == [BIN, "run"]
     p = argparse.ArgumentParser()
     run_cmd.add_arguments(p)
