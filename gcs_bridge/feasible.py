@@ -86,7 +86,7 @@ def exact_visible(
     return out
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class FeasibleArea:
     """X_CF for one convoy position: ``n`` azimuth sections with their blockers.
 
@@ -163,6 +163,8 @@ class FeasibleArea:
     def contains(self, points_xyz: FloatArray) -> BoolArray:
         """Whether each (N, 3) point is in the area."""
         p = np.asarray(points_xyz, dtype=float).reshape(-1, 3)
+        finite = np.all(np.isfinite(p), axis=1)
+        p = np.where(finite[:, None], p, 0.0)
         cx, cy = self.convoy_xy_m
         dx, dy = p[:, 0] - cx, p[:, 1] - cy
         dz = p[:, 2] - self.antenna_m
@@ -172,7 +174,7 @@ class FeasibleArea:
         k = np.floor(ang / d + 0.5).astype(np.int64) % self.n
         rho = self._rho(k, p[:, 2])
         ok = (s <= rho) & (s * s + dz * dz <= self.r_com_max_m**2) & (p[:, 2] >= 0.0)
-        ok &= np.all(np.isfinite(p), axis=1)
+        ok &= finite
         if self.inside_building >= 0:
             ok[:] = False
         if ok.any():  # under the roof of a building lower than the antenna

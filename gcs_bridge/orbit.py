@@ -54,7 +54,7 @@ class DesiredOrbit:
         return Orbit(self.centre_x_m, self.centre_y_m, self.height_m, self.radius_m)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class DesiredOrbits:
     """Batched result of :func:`desired_orbits` (NaN where ``ok`` is False)."""
 

@@ -64,3 +64,11 @@ def test_non_finite_convoy_is_an_error(params):
         FeasibleArea.build(m, (np.inf, 0.0), params)
     with pytest.raises(ValueError, match="mode"):
         FeasibleArea.build(m, (0.0, 0.0), params, mode="bogus")
+
+
+def test_non_finite_points_are_not_feasible(params):
+    m = box_map([(10.0, -50.0, 12.0, 50.0, 20.0)], bounds=(-400, -400, 400, 400))
+    pts = np.array([[np.nan, 0.0, 50.0], [0.0, np.inf, 50.0], [-30.0, 0.0, 50.0]])
+    assert exact_visible(m, np.array([0.0, 0.0, 2.0]), pts, 300.0).tolist() == [False, False, True]
+    fa = FeasibleArea.build(m, (0.0, 0.0), params)
+    assert fa.contains(pts).tolist() == [False, False, True]

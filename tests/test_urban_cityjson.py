@@ -65,3 +65,33 @@ def test_cityjson_errors(tmp_path):
     p.write_text(json.dumps(d))
     with pytest.raises(MapError, match="'b1': vertex index out of range"):
         load_map(p)
+
+
+def test_cityjson_more_errors_and_drops(tmp_path):
+    p = tmp_path / "c.json"
+    d = _doc()
+    d["vertices"] = [[0, 0], [1, 1]]
+    p.write_text(json.dumps(d))
+    with pytest.raises(MapError, match=r"not \[x, y, z\] numbers"):
+        load_map(p)
+    d = _doc()
+    d["vertices"] = []
+    p.write_text(json.dumps(d))
+    with pytest.raises(MapError, match="no vertices"):
+        load_map(p)
+    d = _doc()
+    d["CityObjects"]["b1"]["geometry"] = [{"type": "Solid", "lod": "2", "boundaries": []}]
+    p.write_text(json.dumps(d))
+    with pytest.raises(MapError, match="'b1': geometry has no surfaces"):
+        load_map(p)
+    d = _doc()  # a building of walls only (no roof/ground): no footprint area
+    d["CityObjects"]["b1"]["geometry"][0]["boundaries"][0] = d["CityObjects"]["b1"]["geometry"][0]["boundaries"][0][2:]
+    p.write_text(json.dumps(d))
+    with pytest.raises(MapError, match="'b1': footprint has no area"):
+        load_map(p)
+    d = _doc()
+    d["CityObjects"]["b1"]["attributes"]["TerrainHeight"] = 50.0  # roof below the terrain
+    p.write_text(json.dumps(d))
+    with pytest.warns(UserWarning, match="'b1': height .* not positive; dropped"):
+        m = load_map(p)
+    assert [b.id for b in m.buildings] == ["b2"]

@@ -109,6 +109,14 @@ def test_wgs84_is_projected_about_the_stated_origin(tmp_path):
         (_fc([_feat([[[0, 0], [1, "x"], [1, 1], [0, 0]]])], frame="local"), "not numbers"),
         (_fc([_feat([[[0, 0], [1, 0], [1, None], [0, 0]]])], frame="local"), "not numbers|NaN"),
         (_fc([_feat(SQUARE)], frame="mercator"), "unknown 'frame'"),
+        ({"type": "FeatureCollection", "features": {"a": 1}}, "'features' must be a list"),
+        (_fc([{"type": "Point"}], frame="local"), "feature 0: not a GeoJSON Feature"),
+        (_fc([_feat([], kind="Polygon")], frame="local"), "empty polygon in Polygon"),
+        (_fc([_feat([[]], kind="MultiPolygon")], frame="local"), "empty polygon in MultiPolygon"),
+        (_fc([_feat([[1, 2, 3]])], frame="local"), r"not a list of \[x, y\]"),
+        (_fc([_feat([[[0, 0], [0, 1], [1, 1], [1, np.inf], [0, 0]]])], frame="local"), "NaN or infinite|not finite"),
+        (_fc([_feat(SQUARE)], frame="local", origin={"lat_deg": 95.0, "lon_deg": 4.0}), "stated origin is not valid"),
+        (_fc([_feat(SQUARE)], frame="local", origin={"lat": 51.0}), "stated origin is not valid"),
     ],
 )
 def test_bad_inputs_name_the_feature_and_why(tmp_path, doc, match):
@@ -160,3 +168,47 @@ def test_repairs_warn(tmp_path):
     assert all(b.polygon.is_valid for b in m.buildings)
     assert sum(b.polygon.area for b in m.buildings if b.id.startswith("0")) == pytest.approx(50.0)
     assert len(m.warnings) == 3
+
+
+def test_the_real_map_in_wgs84_gives_the_same_orbits(tmp_path, params):
+    """Round trip through companion.frames: the district written as WGS84 lon/lat about its
+    origin loads back to the same local geometry and the same orbits."""
+    from gcs_bridge.orbit import desired_orbits
+
+    local = load_default_map()
+    org = local.origin
+    doc = json.loads(default_map_path().read_text())
+    for f in doc["features"]:
+        for ring in f["geometry"]["coordinates"]:
+            a = np.asarray(ring, dtype=float)
+            lat, lon, _ = org.to_geodetic(np.column_stack([a, np.zeros(len(a))]))
+            ring[:] = np.column_stack([lon, lat]).tolist()
+    props = {k: v for k, v in doc["properties"].items() if k not in ("local_frame", "window_local")}
+    doc["properties"] = props | {"origin": {"lat_deg": org.lat_deg, "lon_deg": org.lon_deg}}
+    geo = load_map(_write(tmp_path, doc, "wgs84.geojson"))
+    assert geo.n_buildings == local.n_buildings
+    assert geo.origin == org
+    a, b = local.buildings[100].polygon, geo.buildings[100].polygon
+    assert np.allclose(np.asarray(a.exterior.coords), np.asarray(b.exterior.coords), atol=1e-4)
+    xy = np.array([[530.0, 330.0], [300.0, 400.0], [800.0, 200.0]])
+    o1 = desired_orbits(local, xy, params, allow_outside=True)
+    o2 = desired_orbits(geo, xy, params, allow_outside=True)
+    assert np.array_equal(o1.ok, o2.ok)
+    assert np.allclose(o1.height_m, o2.height_m, equal_nan=True)
+    assert np.allclose(o1.centre_xy_m, o2.centre_xy_m, atol=0.01, equal_nan=True)
+
+
+def test_urban_map_api_guards():
+    from gcs_bridge.urban import UrbanMap
+    from gcs_bridge.urban.synthetic import box_map
+
+    with pytest.raises(ValueError, match="at least one building"):
+        UrbanMap((), None, (0.0, 0.0, 1.0, 1.0))
+    m = box_map([(0, 0, 10, 10, 5.0), (20, 0, 30, 10, 7.0)])
+    with pytest.raises(ValueError, match="one finite, non-negative value per building"):
+        m.with_heights(np.array([1.0]))
+    with pytest.raises(ValueError, match="one finite, non-negative value per building"):
+        m.with_heights(np.array([1.0, -2.0]))
+    m2 = m.with_heights(np.array([5.0, 9.0]))
+    assert m2.max_height_m == 9.0 and m2.map_hash != m.map_hash
+    assert m.roof_above(np.array([[5.0, 5.0], [25.0, 5.0], [15.0, 5.0]])).tolist() == [5.0, 7.0, 0.0]

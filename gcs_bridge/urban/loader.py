@@ -263,7 +263,7 @@ def _to_polygons(
             if len(a) >= 2 and not np.array_equal(a[0], a[-1]):
                 notes.append(f"{where}: ring {k} was not closed; closed it")
                 a = np.vstack([a, a[:1]])
-            distinct = np.unique(np.round(a, 6), axis=0)
+            distinct = set(map(tuple, np.round(a, 6).tolist()))
             if len(distinct) < 3:
                 raise MapError(f"{where}: ring {k} has fewer than 3 distinct points (not a polygon)")
             rings.append(a)

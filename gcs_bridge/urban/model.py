@@ -36,7 +36,7 @@ class Building:
     polygon: Polygon
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class EdgeIndex:
     """All footprint walls as arrays, bucketed into square cells (CSR).
 
@@ -69,7 +69,7 @@ class EdgeIndex:
     cheight_m: FloatArray
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class UrbanMap:
     """Buildings, the WGS84 origin of the local frame (if known), bounds and a content hash.
 
@@ -145,19 +145,21 @@ class UrbanMap:
 
 
 def _hash(buildings: tuple[Building, ...], origin: GeoOrigin | None) -> str:
-    items = []
+    """SHA-256 over the sorted per-building digests of mm-rounded rings and heights."""
+    digests = []
     for b in buildings:
-        rings = [b.polygon.exterior, *b.polygon.interiors]
-        items.append(
-            [
-                round(b.height_m, 3),
-                [np.round(np.asarray(r.coords), 3).tolist() for r in rings],
-            ]
-        )
-    items.sort(key=lambda it: json.dumps(it))
+        h = hashlib.sha256(np.int64(round(b.height_m * 1000)).tobytes())
+        for ring in (b.polygon.exterior, *b.polygon.interiors):
+            c = np.round(np.asarray(ring.coords)[:, :2] * 1000.0).astype(np.int64)
+            h.update(np.int64(len(c)).tobytes())
+            h.update(c.tobytes())
+        digests.append(h.digest())
+    digests.sort()
     org = None if origin is None else [origin.lat_deg, origin.lon_deg, origin.alt_m]
-    blob = json.dumps({"v": 1, "origin": org, "buildings": items}, separators=(",", ":"))
-    return hashlib.sha256(blob.encode()).hexdigest()
+    top = hashlib.sha256(json.dumps({"v": 2, "origin": org}).encode())
+    for d in digests:
+        top.update(d)
+    return top.hexdigest()
 
 
 def _build_index(buildings: tuple[Building, ...], bounds: tuple[float, float, float, float]) -> EdgeIndex:
@@ -186,17 +188,17 @@ def _build_index(buildings: tuple[Building, ...], bounds: tuple[float, float, fl
     ix1 = np.floor((np.maximum(x0, x1) - gx0) / cs).astype(np.int64)
     iy0 = np.floor((np.minimum(y0, y1) - gy0) / cs).astype(np.int64)
     iy1 = np.floor((np.maximum(y0, y1) - gy0) / cs).astype(np.int64)
-    cells, items = [], []
-    for e in range(len(x0)):
-        for iy in range(iy0[e], iy1[e] + 1):
-            for ix in range(ix0[e], ix1[e] + 1):
-                if ix1[e] == ix0[e] or iy1[e] == iy0[e] or _seg_hits_box(
-                    x0[e], y0[e], x1[e], y1[e], gx0 + ix * cs, gy0 + iy * cs, cs
-                ):
-                    cells.append(iy * nx + ix)
-                    items.append(e)
-    cells_a = np.asarray(cells, dtype=np.int64)
-    items_a = np.asarray(items, dtype=np.int64)
+    # every (wall, cell) pair of the wall's bounding box, kept where the wall crosses the cell
+    nbx, nby = ix1 - ix0 + 1, iy1 - iy0 + 1
+    cnt = nbx * nby
+    e_rep = np.repeat(np.arange(len(x0)), cnt)
+    local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    cx_ = ix0[e_rep] + local % nbx[e_rep]
+    cy_ = iy0[e_rep] + local // nbx[e_rep]
+    hit = _segs_hit_boxes(x0[e_rep], y0[e_rep], x1[e_rep], y1[e_rep], gx0 + cx_ * cs, gy0 + cy_ * cs, cs)
+    hit |= (nbx[e_rep] == 1) | (nby[e_rep] == 1)  # a one-row/column box: the wall crosses all
+    cells_a = (cy_ * nx + cx_)[hit].astype(np.int64)
+    items_a = e_rep[hit].astype(np.int64)
     order = np.lexsort((-h[items_a], cells_a))  # by cell, tallest wall first
     cells_a, items_a = cells_a[order], items_a[order]
     counts = np.bincount(cells_a, minlength=nx * ny)
@@ -208,10 +210,15 @@ def _build_index(buildings: tuple[Building, ...], bounds: tuple[float, float, fl
                      x0[items_a], y0[items_a], x1[items_a], y1[items_a], h[items_a])
 
 
-def _seg_hits_box(ax: float, ay: float, bx: float, by: float, x0: float, y0: float, cs: float) -> bool:
-    """Liang-Barsky: does segment a-b touch the square [x0, x0+cs] x [y0, y0+cs] (1 mm slack)?"""
+def _segs_hit_boxes(
+    ax: FloatArray, ay: FloatArray, bx: FloatArray, by: FloatArray, x0: FloatArray, y0: FloatArray, cs: float
+) -> NDArray[np.bool_]:
+    """Liang-Barsky, vectorised: does segment a-b touch square [x0, x0+cs] x [y0, y0+cs]
+    (1 mm slack)?"""
     eps = 1e-3
-    t0, t1 = 0.0, 1.0
+    t0 = np.zeros(len(ax))
+    t1 = np.ones(len(ax))
+    ok = np.ones(len(ax), dtype=bool)
     dx, dy = bx - ax, by - ay
     for p, q in (
         (-dx, ax - (x0 - eps)),
@@ -219,15 +226,10 @@ def _seg_hits_box(ax: float, ay: float, bx: float, by: float, x0: float, y0: flo
         (-dy, ay - (y0 - eps)),
         (dy, (y0 + cs + eps) - ay),
     ):
-        if p == 0.0:
-            if q < 0.0:
-                return False
-            continue
-        t = q / p
-        if p < 0.0:
-            t0 = max(t0, t)
-        else:
-            t1 = min(t1, t)
-        if t0 > t1:
-            return False
-    return True
+        zero = p == 0.0
+        ok &= ~(zero & (q < 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(zero, 0.0, q / np.where(zero, 1.0, p))
+        t0 = np.where(~zero & (p < 0.0), np.maximum(t0, t), t0)
+        t1 = np.where(~zero & (p > 0.0), np.minimum(t1, t), t1)
+    return ok & (t0 <= t1)
