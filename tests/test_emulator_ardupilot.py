@@ -180,13 +180,15 @@ def test_roll_override_lapses_after_guided_timeout(air: Link) -> None:
 
 def test_attitude_target_ignored_outside_guided(air: Link) -> None:
     air.set_mode(LOITER)
-    air.pump(6.0)
+    air.pump(30.0)  # settled on the loiter circle
     before = air.roll_deg()
+    rolls = []
     for _ in range(10):
         air.attitude(-40.0)
         air.pump(0.2)
-    assert abs(air.roll_deg() - before) < 8.0
-    assert air.roll_deg() > 0  # still the clockwise loiter bank, never -40
+        rolls.append(air.roll_deg())
+    assert max(abs(r - before) for r in rolls) < 5.0
+    assert min(rolls) > 0  # still the clockwise loiter bank, never -40
 
 
 def test_reposition(air: Link) -> None:

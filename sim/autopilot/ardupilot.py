@@ -40,7 +40,7 @@ DEFAULT_PARAMS = {
     "GUIDED_TIMEOUT": 3.0, "AIRSPEED_MIN": 10.0, "AIRSPEED_MAX": 30.0, "AIRSPEED_CRUISE": 20.0,
     "ROLL_LIMIT_DEG": 45.0, "PTCH_LIM_MAX_DEG": 20.0, "PTCH_LIM_MIN_DEG": -25.0,
     "TECS_CLMB_MAX": 5.0, "TECS_SINK_MAX": 5.0, "TKOFF_ALT": 50.0, "WP_LOITER_RAD": 60.0,
-    "RTL_ALTITUDE": 100.0, "FS_GCS_ENABL": 0.0, "ARMING_CHECK": 1.0, "SYSID_THISMAV": 1.0,
+    "RTL_ALTITUDE": 100.0, "NAVL1_PERIOD": 17.0, "NAVL1_DAMPING": 0.75, "FS_GCS_ENABL": 0.0, "ARMING_CHECK": 1.0, "SYSID_THISMAV": 1.0,
 }
 
 
@@ -69,6 +69,7 @@ class GuidedState:
 
 class ArduPlane:
     name = "ardupilot"
+    LOITER_LAW = "l1"  # ArduPilot's AP_L1_Control loiter
 
     def __init__(self) -> None:
         self.g = GuidedState()

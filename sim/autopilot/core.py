@@ -15,7 +15,16 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from companion.frames import GeoOrigin
-from sim.autopilot.loops import Demand, InnerLoops, Limits, clip, heading_bank, loiter_bank, wrap_pi
+from sim.autopilot.loops import (
+    Demand,
+    InnerLoops,
+    Limits,
+    clip,
+    heading_bank,
+    l1_loiter_bank,
+    loiter_bank,
+    wrap_pi,
+)
 from sim.fdm import Fdm, FdmState, Wind
 
 # Delfshaven, Rotterdam (the default map's neighbourhood)
@@ -257,8 +266,14 @@ class Vehicle:
 
     def loiter_demand(self, st: FdmState, tgt: LoiterTarget, airspeed: float) -> Demand:
         n, e = self.ne_of(st)
-        bank = loiter_bank(n - tgt.north_m, e - tgt.east_m, st.v_north_m_s, st.v_east_m_s,
-                           tgt.radius_m, tgt.ccw, self.bank_limit(), airspeed)
+        if getattr(self.p, "LOITER_LAW", "") == "l1":
+            bank = l1_loiter_bank(n - tgt.north_m, e - tgt.east_m, st.v_north_m_s,
+                                  st.v_east_m_s, tgt.radius_m, tgt.ccw, self.bank_limit(),
+                                  self.params.get("NAVL1_PERIOD", 17.0),
+                                  self.params.get("NAVL1_DAMPING", 0.75))
+        else:
+            bank = loiter_bank(n - tgt.north_m, e - tgt.east_m, st.v_north_m_s, st.v_east_m_s,
+                               tgt.radius_m, tgt.ccw, self.bank_limit(), airspeed)
         return Demand(bank_rad=bank, airspeed_m_s=airspeed, alt_amsl_m=tgt.alt_amsl_m)
 
     def course_bank(self, st: FdmState, course_target_rad: float, bank_limit_rad: float,

@@ -206,3 +206,41 @@ def loiter_bank(
     desired = tangent + sign * corr
     ff = math.atan(gs * gs / (G * max(radius_m, 10.0))) * sign
     return clip(ff + 1.5 * wrap_pi(desired - course), -bank_limit_rad, bank_limit_rad)
+
+
+def l1_loiter_bank(
+    north_m: float, east_m: float, v_north: float, v_east: float,
+    radius_m: float, ccw: bool, bank_limit_rad: float,
+    period_s: float = 17.0, damping: float = 0.75,
+) -> float:
+    """ArduPilot's L1 loiter law (AP_L1_Control::update_loiter, NAVL1_PERIOD/_DAMPING):
+    L1 capture outside the circle, PD on the radial error plus the centripetal term on it.
+    (north, east) from the circle's centre; returns the bank demand."""
+    direction = -1.0 if ccw else 1.0
+    omega = 2.0 * math.pi / period_s
+    kx, kv = omega * omega, 2.0 * damping * omega
+    k_l1 = 4.0 * damping * damping
+    gs = max(math.hypot(v_north, v_east), 1.0)
+    l1_dist = damping * period_s * gs / math.pi
+    d = math.hypot(north_m, east_m)
+    if d > 0.1:
+        un, ue = north_m / d, east_m / d
+    else:
+        un, ue = (v_north / gs, v_east / gs)
+    xtrack_vel_cap = un * v_east - ue * v_north  # A_air_unit x groundspeed
+    ltrack_vel_cap = -(v_north * un + v_east * ue)
+    nu = clip(math.atan2(xtrack_vel_cap, ltrack_vel_cap), -math.pi / 2, math.pi / 2)
+    acc_cap = k_l1 * gs * gs / l1_dist * math.sin(nu)
+    xtrack_vel_circ = -ltrack_vel_cap
+    xtrack_err_circ = d - radius_m
+    acc_pd = xtrack_err_circ * kx + xtrack_vel_circ * kv
+    vel_tangent = xtrack_vel_cap * direction
+    if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
+        acc_pd = max(acc_pd, 0.0)
+    acc_ctr = vel_tangent * vel_tangent / max(0.5 * radius_m, radius_m + xtrack_err_circ)
+    acc_circ = direction * (acc_pd + acc_ctr)
+    if xtrack_err_circ > 0.0 and direction * acc_cap < direction * acc_circ:
+        acc = acc_cap
+    else:
+        acc = acc_circ
+    return clip(math.atan(acc / G), -bank_limit_rad, bank_limit_rad)
