@@ -242,6 +242,7 @@ def _download(
 
 def _verify(path: Path, map_hash: str | None, params_hash: str | None) -> None:
     try:
-        OrbitTable.load(path, map_hash, params_hash, verify_data=True, mmap_file=False).close()
+        # memory-mapped: a city-sized table is verified page by page, not read into RAM
+        OrbitTable.load(path, map_hash, params_hash, verify_data=True, mmap_file=True).close()
     except TableError as exc:
         raise TableFetchError(f"fetched table failed verification: {exc}; old table kept") from exc

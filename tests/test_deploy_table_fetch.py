@@ -82,7 +82,7 @@ def test_wrong_map_or_params_hash_is_refused_before_download(peers, params, tmp_
 def _tamper(srv, data: bytes, sha_of: bytes) -> None:
     m = dataclasses.replace(srv.manifest, sha256=hashlib.sha256(sha_of).hexdigest(),
                             size_bytes=len(data))
-    srv._snap = Snapshot(m, data, srv._snap.stat)
+    srv._snap = Snapshot(m, lambda off, n: data[off:off + n], srv._snap.stat)
 
 
 def test_corruption_in_transit_fails_the_checksum(peers, params, tmp_path):
