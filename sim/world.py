@@ -25,6 +25,7 @@ from typing import Any
 
 from companion import messages
 from sim.autopilot.core import Personality, Vehicle, VehicleConfig
+from sim.fdm import FdmError
 from sim.mavlink_endpoint import MavlinkEndpoint, Telemetry
 
 DT_S = 1.0 / 60.0  # autopilot/world tick (JSBSim runs two 1/120 s steps per tick)
@@ -151,7 +152,10 @@ class World:
             self.ticks += 1
             self.t_s = t = self.ticks * DT_S
             for sv in self.vehicles:
-                sv.vehicle.step(t, DT_S)
+                try:
+                    sv.vehicle.step(t, DT_S)
+                except FdmError as exc:  # one diverged aircraft must not stop the others
+                    sv.vehicle.crash(sv.vehicle._state, f"Crash: {exc}")
                 sv.telemetry.tick(t)
             if self._pub is not None and t >= self._next_clock_s:
                 self._next_clock_s = t + CLOCK_PERIOD_S

@@ -137,3 +137,27 @@ def test_px4_params_and_bad_mode(air: Link) -> None:
     assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 42, 0) == DENIED
     assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 4, 4) == TEMP  # AUTO.MISSION without mission
     assert air.long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == TEMP  # no disarm in flight
+
+
+def test_a_dive_into_the_ground_is_a_crash_and_the_other_vehicle_flies_on() -> None:
+    cfgs = [_cfg(start="air", start_alt_m=40.0, boot_delay_s=0.0),
+            _cfg(instance=1, start="air", boot_delay_s=0.0, start_offset_ne_m=(0.0, 300.0))]
+    with World(cfgs, speedup=None) as w:
+        link = Link(w)
+        _stream_attitude(link, 0.0, 1.0)
+        link.attitude(0.0, 2.0, type_mask=0x07, thrust=0.6)
+        assert _offboard_mode(link) == A
+        v = w.vehicles[0].vehicle
+        for _ in range(150):
+            link.attitude(10.0, -25.0, type_mask=0x07, thrust=1.0)  # nothing stops it
+            link.pump(0.1)
+            if not v.flying:
+                break
+        assert not v.flying and not v.armed
+        assert any("crash" in m.text for m in link.log if m.get_type() == "STATUSTEXT")
+        g = link.last("GLOBAL_POSITION_INT")
+        n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+        assert math.hypot(n, e) > 50.0  # it lies where it hit, not back at home
+        link.pump(2.0)
+        assert w.vehicles[1].vehicle.flying
+        link.close()

@@ -168,6 +168,7 @@ class Vehicle:
         self.loiter: LoiterTarget | None = None
         self.takeoff_alt_m = 50.0
         self.launched_s = -1e9
+        self.ground_at = cfg.home  # where the aircraft stands when not flying
         self._state: FdmState | None = None
         self.launch_heading_rad = math.radians(cfg.start_heading_deg)
         if cfg.start == "air":
@@ -218,7 +219,7 @@ class Vehicle:
             if self.flying:
                 self._state = self.fdm.state()
             else:
-                h = self.cfg.home
+                h = self.ground_at
                 self._state = FdmState(
                     t_s=self.t_s, lat_deg=h[0], lon_deg=h[1], alt_amsl_m=h[2], alt_agl_m=0.0,
                     v_north_m_s=0.0, v_east_m_s=0.0, v_down_m_s=0.0, roll_rad=0.0,
@@ -290,7 +291,7 @@ class Vehicle:
     # --- the step ---------------------------------------------------------------------------------
     def launch(self) -> None:
         """Catapult/hand launch: the aircraft leaves the ground at 15 m/s, 2 m up."""
-        h = self.cfg.home
+        h = self.ground_at
         self.fdm.reset(h[0], h[1], h[2] + 2.0, math.degrees(self.launch_heading_rad), 15.0,
                        ground_amsl_m=h[2], throttle=1.0, alpha_rad=0.05)
         self.fdm.set_wind(self.cfg.wind)
@@ -322,10 +323,17 @@ class Vehicle:
         self._state = None
         st = self.state()
         if st.alt_agl_m < 0.3 and self.t_s - self.launched_s > 2.0 and st.climb_m_s <= 0.0:
-            self.flying = False
-            self.armed = False
-            self._state = None
-            self.statustext(4, "Landed (crash) - disarmed")
+            self.crash(st, "Landed (crash) - disarmed")
+
+    def crash(self, st: FdmState | None, text: str) -> None:
+        """Stop flying where it is (or at its last known point): disarmed, on the ground."""
+        if st is not None:
+            self.ground_at = (st.lat_deg, st.lon_deg, self.cfg.home[2])
+        self.launch_heading_rad = st.yaw_rad if st is not None else self.launch_heading_rad
+        self.flying = False
+        self.armed = False
+        self._state = None
+        self.statustext(2, text)
 
 
 def clamp_airspeed(v: Vehicle, value: float) -> float:
