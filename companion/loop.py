@@ -23,6 +23,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
@@ -48,6 +49,7 @@ from companion.supervisor import STATUS_STATE, Decision, Observation, State, Sup
 log = logging.getLogger("companion.loop")
 
 SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
+RELEASE_QUIET_S = 2.0  # after the pilot takes the mode: this long without anything sent
 
 
 class VehicleLink(Protocol):
@@ -94,14 +96,16 @@ class LoopCounters:
     track_rejected: dict[str, int] = field(default_factory=dict)
     guidance_status: dict[str, int] = field(default_factory=dict)
     guidance_errors: int = 0
+    lookup_errors: int = 0
     hand_backs: int = 0
     releases: int = 0
-    tick_cost_s: list[float] = field(default_factory=list)
+    tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
 
     def flat(self) -> dict[str, int]:
         out = {"ticks": self.ticks, "overruns": self.overruns, "missed_ticks": self.missed_ticks,
                "commands": self.commands, "refused": self.refused,
-               "guidance_errors": self.guidance_errors, "hand_backs": self.hand_backs,
+               "guidance_errors": self.guidance_errors, "lookup_errors": self.lookup_errors,
+               "hand_backs": self.hand_backs,
                "releases": self.releases}
         out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
         out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
@@ -166,6 +170,7 @@ class Companion:
         self.last_sent: list[Sent] = []
         self._seq = 0
         self._last_text = ("", -math.inf)
+        self._released_s = math.inf
 
     # --- helpers --------------------------------------------------------------------------
     def mission_now(self) -> float:
@@ -247,7 +252,11 @@ class Companion:
         now_valid = False
         if state is not None and self.track.has_track:
             holding = age > self.p.companion.track_predict_s
-            lookup, now_valid = self._lookup(state, holding)
+            try:
+                lookup, now_valid = self._lookup(state, holding)
+            except Exception as exc:  # a damaged table page, a bad prediction: no orbit
+                self.counters.lookup_errors += 1
+                log.warning("orbit lookup failed: %s: %s", exc.__class__.__name__, exc)
         obs = Observation(
             autopilot_seen=adapter is not None,
             link_ok=link_ok,
@@ -260,6 +269,9 @@ class Companion:
             pair_ok=pair is not None or not self.expect_pair,
         )
         d = self.supervisor.step(obs)
+        if d.state == State.RELEASED and (self.last_decision is None
+                                          or self.last_decision.state != State.RELEASED):
+            self._released_s = t0
         sent: list[Sent] = []
         out: GuidanceOutput | None = None
         if d.release and adapter is not None:
@@ -282,8 +294,12 @@ class Companion:
                 if out.status in (GuidanceStatus.FALLBACK_SHIFT, GuidanceStatus.FALLBACK_LVFG):
                     d = self.supervisor.amend(d, "solver_fallback")
                 sent += self._send(adapter, out, state, t0)
-        elif adapter is not None and state is not None and d.state in (
-                State.WAITING, State.RELEASED) and state.armed:
+        elif adapter is not None and state is not None and state.armed and (
+                d.state == State.WAITING
+                or (d.state == State.RELEASED and t0 - self._released_s >= RELEASE_QUIET_S)):
+            # PX4 only (ArduPlane sends nothing): the setpoint stream OFFBOARD needs, which
+            # PX4 ignores outside OFFBOARD; after a release only once the pilot has had
+            # RELEASE_QUIET_S of silence
             sent += adapter.prime(state, t0)
         self.last_output = out
         self.last_sent = sent
@@ -291,9 +307,10 @@ class Companion:
         elapsed = self.clock.now() - t0
         if elapsed > self.p.companion.tick_s:
             self.counters.overruns += 1
-        if self.cost_timer:
-            self.counters.tick_cost_s.append(self.cost_timer() - c0)
-        self._log_line(t0, elapsed, d, state, lookup, out, sent, age)
+        cost = self.cost_timer() - c0 if self.cost_timer else None
+        if cost is not None:
+            self.counters.tick_cost_s.append(cost)
+        self._log_line(t0, elapsed, d, state, lookup, out, sent, age, cost)
         self.last_decision = d
         if self.on_tick is not None:
             self.on_tick(d)
@@ -401,7 +418,7 @@ class Companion:
 
     def _log_line(self, t0: float, elapsed: float, d: Decision, state: VehicleState | None,
                   lookup: OrbitLookup | None, out: GuidanceOutput | None, sent: list[Sent],
-                  age: float) -> None:
+                  age: float, cost_s: float | None = None) -> None:
         if self.log_file is None:
             return
         rec: dict[str, Any] = {
@@ -409,6 +426,8 @@ class Companion:
             "reasons": list(d.reasons), "elapsed_s": round(elapsed, 5),
             "track_age_s": round(age, 3) if math.isfinite(age) else None,
         }
+        if cost_s is not None:
+            rec["cost_ms"] = round(cost_s * 1e3, 3)
         if state is not None:
             rec["uav"] = [round(v, 2) for v in (state.x_m, state.y_m, state.z_m, state.chi_rad,
                                                 state.airspeed_m_s, state.turn_rate_rad_s)]

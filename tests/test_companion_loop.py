@@ -393,3 +393,28 @@ def test_far_from_the_orbit_lvfg_flies_the_approach(rig, params):
     feed(bus, clock)
     tick(comp, clock)
     assert not comp.approaching
+
+
+def test_px4_release_sends_nothing_then_primes_again_for_a_handback(params):
+    clock = ManualClock(10.0)
+    link = FakeLink(clock, autopilot="px4")
+    link.vs = VehicleState(stamp_s=10.0, x_m=-60.0, y_m=30.0, z_m=70.0, chi_rad=0.0,
+                           gamma_rad=0.0, airspeed_m_s=20.0, mode="OFFBOARD", armed=True)
+    bus = FakeBus()
+    comp = Companion(params, uav_id="uav1", orbits=Orbits(), guidance=Lvfg(params),
+                     fallback=Lvfg(params), link=link, expect_pair=False,
+                     make_adapter=lambda kind: make_adapter(kind, link, params, ORIGIN),
+                     clock=clock, bus=bus)
+    feed(bus, clock)
+    assert tick(comp, clock).state == State.ENGAGED
+    link.vs = replace(link.vs, mode="AUTO.LOITER")
+    link.calls.clear()
+    for _ in range(4):  # RELEASE_QUIET_S: silence
+        feed(bus, clock)
+        assert tick(comp, clock).state == State.RELEASED
+        for _ in range(5):
+            comp.stream()
+    assert link.calls == []
+    feed(bus, clock)
+    tick(comp, clock)
+    assert link.of("position") and not link.of("attitude")  # priming, ignored outside OFFBOARD
