@@ -225,9 +225,8 @@ def build_from_function(
     workers: int = 1,
     dask: str | None = None,
     progress: bool = True,
-    restarts: int = 1,
+    restarts: int = 0,
     hyper_subset: int = 300,
-    safe_radius: int = 0,
     dask_timeout_s: float = 10.0,
     meta: dict[str, Any] | None = None,
 ) -> BuildReport:
@@ -254,12 +253,6 @@ def build_from_function(
     t_h[street] = exact.height_m
     t_off = np.full((len(train_xy), 2), np.nan)
     t_off[street] = exact.centre_xy_m - train_xy[street]
-    if safe_radius > 0:
-        from scipy.ndimage import maximum_filter
-
-        grid_h = np.where(t_ok, t_h, -np.inf).reshape(len(tys), len(txs))
-        grid_h = maximum_filter(grid_h, size=2 * safe_radius + 1, mode="nearest")
-        t_h = np.where(t_ok, grid_h.ravel(), np.nan)
     timings["exact_orbits"] = time.perf_counter() - t_start
     if not t_ok.any():
         raise TablesError("no training position has an orbit: nothing to learn")
@@ -386,9 +379,8 @@ def build_table(
     workers: int = 1,
     dask: str | None = None,
     progress: bool = True,
-    restarts: int = 1,
+    restarts: int = 0,
     hyper_subset: int = 300,
-    safe_radius: int = 0,
 ) -> BuildReport:
     """Build the orbit table of ``umap`` (``gcs_bridge.urban.UrbanMap``) over its bounds or
     over the sub-``area`` (x0, y0, x1, y1) of it."""
@@ -405,6 +397,6 @@ def build_table(
         map_hash=umap.map_hash,
         inside_fn=lambda p: np.asarray(umap.building_at(p) >= 0),
         workers=workers, dask=dask, progress=progress, restarts=restarts,
-        hyper_subset=hyper_subset, safe_radius=safe_radius,
+        hyper_subset=hyper_subset,
         meta={"map_source": str(getattr(umap, "source", "")), "n_buildings": len(umap.buildings)},
     )

@@ -36,7 +36,7 @@ class TileTask:
     pred_xy_m: FloatArray  # (m, 2)
     train_step_m: float
     seed: int
-    restarts: int = 1
+    restarts: int = 0
     hyper_subset: int = 300
 
 
@@ -104,17 +104,44 @@ def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int) -> Any:
     from sklearn.gaussian_process import GaussianProcessRegressor
 
     span = float(np.ptp(x, axis=0).max()) + task.train_step_m
-    gp = make_gp(task.train_step_m, span, seed, task.restarts)
+    xs, ys = x, y
     if len(x) > task.hyper_subset:
-        pick = np.random.default_rng(seed).choice(len(x), task.hyper_subset, replace=False)
-        sub = _fit(gp, x[np.sort(pick)], y[np.sort(pick)])
+        pick = np.sort(np.random.default_rng(seed).choice(len(x), task.hyper_subset, replace=False))
+        xs, ys = x[pick], y[pick]
+    sub = _fit(make_gp(task.train_step_m, span, seed, task.restarts), xs, ys)
+    if task.restarts == 0 and _at_bound(sub.kernel_):
+        # the optimum sits on a bound: try random starts before accepting it
+        sub = _fit(make_gp(task.train_step_m, span, seed, 3), xs, ys)
+    if len(x) > task.hyper_subset:
         gp = GaussianProcessRegressor(
             kernel=sub.kernel_, normalize_y=True, optimizer=None, copy_X_train=False
         )
         gp = _fit(gp, x, y)
         gp.log_marginal_likelihood_value_ = gp.log_marginal_likelihood(gp.kernel_.theta)
         return gp
-    return _fit(gp, x, y)
+    return sub
+
+
+def _at_bound(kernel: Any) -> bool:
+    """Signal variance or length scale on a bound, or the noise on its upper bound (log
+    space; theta = [log C, log l, log noise]). Noise at its floor is fine: exact data."""
+    theta, b = kernel.theta, kernel.bounds
+    near_lo = np.abs(theta - b[:, 0]) < 0.01
+    near_hi = np.abs(theta - b[:, 1]) < 0.01
+    return bool(near_lo[:2].any() or near_hi.any())
+
+
+def loo_residuals(gp: Any) -> FloatArray:
+    """Leave-one-out residuals of a fitted GP at its training nodes, in target units:
+    r_i = [K^-1 y]_i / [K^-1]_ii (Rasmussen & Williams Eq. 5.12), (n,) or (n, k)."""
+    from scipy.linalg import solve_triangular
+
+    n = gp.L_.shape[0]
+    linv = solve_triangular(gp.L_, np.eye(n), lower=True)
+    kinv_diag = np.einsum("ij,ij->j", linv, linv)
+    alpha = np.asarray(gp.alpha_)
+    r = alpha / (kinv_diag if alpha.ndim == 1 else kinv_diag[:, None])
+    return np.asarray(r * gp._y_train_std, dtype=np.float64)
 
 
 def fit_tile(task: TileTask) -> TileResult:
@@ -141,7 +168,14 @@ def fit_tile(task: TileTask) -> TileResult:
         gp_c = fit_gp(x, task.train_offset_m, task, task.seed + 1)
         h, s = gp_h.predict(xp, return_std=True)
         off = gp_c.predict(xp)
-    hyper = {"n_train": n, "n_hyper": min(n, task.hyper_subset), "height": _describe(gp_h), "centre_offset": _describe(gp_c)}
+        rh = loo_residuals(gp_h)
+        rc = np.linalg.norm(loo_residuals(gp_c).reshape(n, 2), axis=1)
+    hyper = {
+        "n_train": n, "n_hyper": min(n, task.hyper_subset),
+        "height": _describe(gp_h), "centre_offset": _describe(gp_c),
+        "loo_rmse_height_m": float(np.sqrt(np.mean(rh**2))),
+        "loo_rmse_centre_m": float(np.sqrt(np.mean(rc**2))),
+    }
     return TileResult(
         task.index,
         np.asarray(h, dtype=np.float64),

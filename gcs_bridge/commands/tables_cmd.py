@@ -52,8 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the GP tiles on this Dask scheduler instead of the local pool")
     b.add_argument("--area", type=_area, default=None, metavar="X0,Y0,X1,Y1",
                    help="only this part of the map (local metres)")
-    b.add_argument("--restarts", type=int, default=1,
-                   help="extra random starts of the hyper-parameter optimiser per GP (default 1)")
+    b.add_argument("--restarts", type=int, default=0,
+                   help="extra random starts of the hyper-parameter optimiser per GP (default 0: "
+                        "3 only where the optimum lands on a bound)")
     b.add_argument("--hyper-subset", type=_positive_int, default=300,
                    help="training nodes per GP used to fit the hyper-parameters (default 300)")
     b.add_argument("--no-progress", action="store_true", help="no progress bars")
