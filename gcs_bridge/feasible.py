@@ -13,6 +13,7 @@ point against every extruded footprint, plus the range limit.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +37,15 @@ MODES = {"ray": K.MODE_RAY, "sector": K.MODE_SECTOR}
 def n_sections(azimuth_step_deg: float) -> int:
     """Number of half-plane sections (two per full vertical cross-section) for a step."""
     return max(4, int(round(360.0 / azimuth_step_deg)))
+
+
+@functools.lru_cache(maxsize=8)
+def section_tables(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """cos/sin of the sector edges (2n) and of the section azimuths (n), computed once."""
+    out = K.section_tables(n)
+    for a in out:
+        a.setflags(write=False)
+    return out  # type: ignore[no-any-return]
 
 
 def index_args(umap: UrbanMap) -> tuple:  # type: ignore[type-arg]
@@ -138,7 +148,7 @@ class FeasibleArea:
             return cls(umap, (float(xy[0]), float(xy[1])), za, fp.r_com_max_m, n, mode,
                        np.zeros((n, 1)), empty, inside)
         ks, aa, hh = K.section_blockers(xy[0], xy[1], za, fp.r_com_max_m, n, MODES[mode],
-                                        *index_args(umap))
+                                        *section_tables(n), *index_args(umap))
         a, h = _pareto(ks, aa, hh, n)
         return cls(umap, (float(xy[0]), float(xy[1])), za, fp.r_com_max_m, n, mode, a, h, -1)
 

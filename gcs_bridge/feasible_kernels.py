@@ -222,9 +222,9 @@ def horizon_slopes(cx, cy, za, r, n, mode, tau, tables, x0, y0, x1, y1, eh, gx0,
 
 
 @njit(cache=True)
-def section_blockers(cx, cy, za, r, n, mode, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
+def section_blockers(cx, cy, za, r, n, mode, cosv, sinv, ux, uy, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny,
+                     cstart, cedges):
     """All (section, distance, height) wall hits within range, for a full FeasibleArea."""
-    cosv, sinv, ux, uy = section_tables(n)
     buf = np.empty(n // 2 + 3)
     cap = 4096
     ks = np.empty(cap, dtype=np.int64)
@@ -491,12 +491,12 @@ def _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, 
 
 
 @njit(cache=True)
-def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, cosv, sinv, ux, uy,
                  x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
     """Desired orbits for (N, 2) positions: out (N, 5) = centre x, y, height, radius, tallest
     building in range; code (N,) = OK / NO_HEIGHT / TOO_TALL. ``skip`` rows stay NaN."""
     npos = xy.shape[0]
-    tables = section_tables(n)
+    tables = (cosv, sinv, ux, uy)
     out = np.full((npos, 5), np.nan)
     code = np.zeros(npos, dtype=np.int64)
     for i in range(npos):
@@ -507,11 +507,11 @@ def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_m
 
 
 @njit(cache=True, parallel=True)
-def orbits_batch_par(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode,
+def orbits_batch_par(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, cosv, sinv, ux, uy,
                      x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
     """:func:`orbits_batch` on numba threads."""
     npos = xy.shape[0]
-    tables = section_tables(n)
+    tables = (cosv, sinv, ux, uy)
     out = np.full((npos, 5), np.nan)
     code = np.zeros(npos, dtype=np.int64)
     for i in prange(npos):

@@ -25,7 +25,7 @@ from companion.datatypes import Orbit, OrbitLookup
 from companion.params import Params
 
 from . import feasible_kernels as K
-from .feasible import MODES, index_args, n_sections, run_threaded
+from .feasible import MODES, index_args, n_sections, run_threaded, section_tables
 from .urban import UrbanMap
 
 FloatArray = NDArray[np.float64]
@@ -131,7 +131,7 @@ def desired_orbits(
         np.where(finite[:, None], pts, 0.0), skip, fp.convoy_antenna_height_m,
         fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode], op.h_min_m,
         op.h_max_m, fp.height_step_m, op.eps2_m, op.r_d_m, centre,
-        *index_args(umap), umap.index.cell_hmax,
+        *section_tables(n_sections(fp.azimuth_step_deg)), *index_args(umap), umap.index.cell_hmax,
     )
     if workers > 1 and n_pos > 64:
         out, kcode = run_threaded(K.orbits_batch_par, args, workers)

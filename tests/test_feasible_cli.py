@@ -58,6 +58,8 @@ def test_bad_map_and_params(tmp_path, capsys):
     assert "missing section" in capsys.readouterr().err
     assert main(["feasible", "--at", "nan", "0", "--no-picture"]) == 2
     assert "not finite" in capsys.readouterr().err
+    assert main(["feasible", "--at", "530", "330", "--out", str(tmp_path / "no" / "such" / "x.png")]) == 2
+    assert "cannot write picture" in capsys.readouterr().err
 
 
 def test_latlon_needs_an_origin(tmp_path, capsys):
