@@ -78,6 +78,45 @@ class Wind:
 
 
 @dataclass(frozen=True, slots=True)
+class Gust:
+    """A horizontal (1 - cos) gust at simulator time ``at_s``: ``speed_m_s`` from ``from_deg``
+    (rises in ``rise_s``, holds ``steady_s``, decays in ``fall_s``)."""
+
+    at_s: float
+    speed_m_s: float
+    from_deg: float = 0.0
+    rise_s: float = 1.0
+    steady_s: float = 2.0
+    fall_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.at_s) and self.at_s >= 0.0):
+            raise ValueError(f"gust time {self.at_s!r} s must be >= 0")
+        if not (math.isfinite(self.speed_m_s) and 0.0 < self.speed_m_s <= 20.0):
+            raise ValueError(f"gust speed {self.speed_m_s!r} m/s must be in (0, 20]")
+        for name, v in (("rise", self.rise_s), ("steady", self.steady_s), ("fall", self.fall_s)):
+            if not (math.isfinite(v) and 0.0 <= v <= 60.0):
+                raise ValueError(f"gust {name} time {v!r} s must be in 0..60")
+
+    @property
+    def towards_ned(self) -> tuple[float, float, float]:
+        to = math.radians(self.from_deg + 180.0)
+        return math.cos(to), math.sin(to), 0.0
+
+    @staticmethod
+    def parse(text: str) -> Gust:
+        """``"AT_S,SPEED[,FROM_DEG]"``, e.g. ``"30,6,270"``."""
+        parts = [p.strip() for p in text.split(",") if p.strip()]
+        if len(parts) not in (2, 3):
+            raise ValueError(f"gust {text!r}: expected AT_S,SPEED[,FROM_DEG]")
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError as exc:
+            raise ValueError(f"gust {text!r}: numbers expected") from exc
+        return Gust(*vals)
+
+
+@dataclass(frozen=True, slots=True)
 class FdmState:
     t_s: float
     lat_deg: float
@@ -237,9 +276,14 @@ class Fdm:
         else:
             s("atmosphere/turb-type", 0)
 
+    def gust(self, g: Gust) -> None:
+        """Start a scenario gust now."""
+        self.cosine_gust(g.speed_m_s, g.towards_ned, g.rise_s, g.steady_s, g.fall_s)
+
     def cosine_gust(self, magnitude_m_s: float, direction_ned: tuple[float, float, float],
                     rise_s: float = 1.0, steady_s: float = 2.0, fall_s: float = 1.0) -> None:
-        """A (1 - cos) gust in the local NED frame, starting now."""
+        """A (1 - cos) gust in the local NED frame, starting now; ``direction_ned`` is where
+        the air moves to."""
         if not (math.isfinite(magnitude_m_s) and abs(magnitude_m_s) <= 30.0):
             raise FdmError(f"gust magnitude {magnitude_m_s!r} m/s must be within +-30")
         s = self._set

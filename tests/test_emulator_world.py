@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import socket
 import threading
 import time
@@ -100,3 +101,24 @@ def test_relay_sim_vehicle_runs_and_refuses_bad_arguments(capsys: pytest.Capture
         relay_sim(["vehicle", "--wind", "99"])
     with pytest.raises(SystemExit):
         relay_sim(["vehicle", "--speedup", "fast"])
+
+
+def test_scenario_gust_hits_at_its_sim_time() -> None:
+    from sim.fdm import Gust
+
+    with pytest.raises(ValueError, match="gust speed"):
+        Gust(1.0, 50.0)
+    with pytest.raises(ValueError, match="AT_S"):
+        Gust.parse("5")
+    cfg = _cfg(gusts=(Gust.parse("3,6,0"),))  # 6 m/s from the north at t = 3 s
+    with World([cfg], speedup=None) as w:
+        v = w.vehicles[0].vehicle
+        drift = []  # ground velocity minus air velocity (north): the air mass's motion
+        while w.t_s < 6.0:
+            w.step()
+            st = v.state()
+            air_n = st.airspeed_m_s * math.cos(st.yaw_rad) * math.cos(st.pitch_rad)
+            drift.append((w.t_s, st.v_north_m_s - air_n))
+        assert max(abs(d) for t, d in drift if 1.0 < t < 2.9) < 1.0
+        during = [d for t, d in drift if 4.2 < t < 5.8]
+        assert max(during) < -4.0 and min(during) > -8.5  # ~6 m/s (alpha, beta aside)

@@ -25,7 +25,7 @@ from sim.autopilot.loops import (
     loiter_bank,
     wrap_pi,
 )
-from sim.fdm import Fdm, FdmState, Wind
+from sim.fdm import Fdm, FdmState, Gust, Wind
 
 # Delfshaven, Rotterdam (the default map's neighbourhood)
 DEFAULT_HOME = (51.9075, 4.4455, 0.0)
@@ -59,6 +59,7 @@ class VehicleConfig:
     start_airspeed_m_s: float = 20.0
     start_offset_ne_m: tuple[float, float] = (0.0, 0.0)
     wind: Wind = field(default_factory=Wind)
+    gusts: tuple[Gust, ...] = ()
     params: dict[str, float] = field(default_factory=dict)
     seed: int = 0
     boot_mode_reset_s: float = 0.0  # ArduPlane quirk: a mode set before this is replaced
@@ -169,6 +170,7 @@ class Vehicle:
         self.takeoff_alt_m = 50.0
         self.launched_s = -1e9
         self.ground_at = cfg.home  # where the aircraft stands when not flying
+        self._gusts = sorted(cfg.gusts, key=lambda g: g.at_s)
         self._state: FdmState | None = None
         self.launch_heading_rad = math.radians(cfg.start_heading_deg)
         if cfg.start == "air":
@@ -307,6 +309,8 @@ class Vehicle:
             # by the initial mode when the boot finishes
             self._early_mode = False
             self.set_mode(self.p.initial_mode())
+        while self._gusts and t_s >= self._gusts[0].at_s:
+            self.fdm.gust(self._gusts.pop(0))  # scenario gusts, in simulator time
         if not self.flying:
             self._state = None
             if self.armed and self.p.ready_to_launch(self):

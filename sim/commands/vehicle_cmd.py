@@ -15,7 +15,7 @@ import time
 
 from companion.zenoh_session import ZenohConfigError, add_zenoh_arguments, options_from_args
 from sim.autopilot.core import DEFAULT_HOME, VehicleConfig, VehicleConfigError
-from sim.fdm import FdmError, Wind
+from sim.fdm import FdmError, Gust, Wind
 from sim.mavlink_endpoint import EndpointError
 
 
@@ -34,6 +34,13 @@ def _speedup(text: str) -> float | None:
 def _wind(text: str) -> Wind:
     try:
         return Wind.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _gust(text: str) -> Gust:
+    try:
+        return Gust.parse(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
@@ -71,6 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="K x real time, or 'max' for as fast as possible (default 1)")
     p.add_argument("--wind", type=_wind, default=Wind(),
                    help="SPEED[,FROM_DEG[,none|light|moderate|severe]], e.g. 5,270,light")
+    p.add_argument("--gust", type=_gust, action="append", default=[],
+                   help="AT_S,SPEED[,FROM_DEG]: a (1-cos) gust at that sim time (repeatable)")
     p.add_argument("--home", type=_home, default=DEFAULT_HOME, help="LAT,LON[,GROUND_ALT_M]")
     p.add_argument("--boot-delay", type=float, default=20.0,
                    help="arming refused this many sim seconds after boot (default 20, as "
@@ -112,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             udp_port=args.udp_port, tcp_port=args.tcp_port, home=args.home,
             boot_delay_s=args.boot_delay, boot_mode_reset_s=args.boot_mode_reset,
             start=args.start, start_alt_m=args.start_alt,
-            start_offset_ne_m=(0.0, 150.0 * k), wind=args.wind, params=dict(args.param))
+            start_offset_ne_m=(0.0, 150.0 * k), wind=args.wind, gusts=tuple(args.gust), params=dict(args.param))
             for k in range(args.count)]
         zopts = options_from_args(args) if (args.connect or args.listen or args.zenoh_config) \
             else None
