@@ -161,3 +161,17 @@ def test_a_dive_into_the_ground_is_a_crash_and_the_other_vehicle_flies_on() -> N
         link.pump(2.0)
         assert w.vehicles[1].vehicle.flying
         link.close()
+
+
+def test_com_of_loss_t_is_a_parameter(air: Link) -> None:
+    air.mav.param_set_send(air.sysid, 1, b"COM_OF_LOSS_T", 2.5, mav.MAV_PARAM_TYPE_REAL32)
+    got = [m for m in air.pump(0.2) if m.get_type() == "PARAM_VALUE"]
+    assert got and got[0].param_value == pytest.approx(2.5)
+    _stream_attitude(air, 0.0, 1.0)
+    air.attitude(0.0, 2.0, type_mask=0x07, thrust=0.55)
+    assert _offboard_mode(air) == A
+    _stream_attitude(air, 0.0, 1.5)
+    t_stop = air.w.t_s
+    assert air.pump_until(lambda: air.mode() == AUTO_RTL, 5.0)
+    assert 2.3 < air.w.t_s - t_stop < 3.7
+    assert air.w.states()[0].airspeed_m_s > 10.0
