@@ -87,3 +87,11 @@ def test_hash_stable_and_sensitive(params):
     other = params_from_mapping(data)
     assert other.hash() != params.hash()
     assert other.hash("nmpc") == params.hash("nmpc")
+
+
+def test_packaged_default_is_the_params_file():
+    """The wheel ships companion/data/default.toml (a link to params/default.toml), so a
+    board installed with pip has the same defaults as the source tree."""
+    packaged = ROOT / "companion" / "data" / "default.toml"
+    assert packaged.read_bytes() == DEFAULT.read_bytes()
+    assert load_params(packaged).hash() == load_params(DEFAULT).hash()
