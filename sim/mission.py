@@ -432,7 +432,57 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
     truth.poll()
     run.logs["truth"] = truth_path
     run.wall_s = time.monotonic() - wall0
+    save_run(run)
     return run
+
+
+def save_run(run: MissionRun) -> None:
+    """``run.json`` in the report folder: enough to rebuild the run (:func:`load_run`)."""
+    cfg = run.config
+    doc = {"config": {k: (str(v) if isinstance(v, Path) else v)
+                      for k, v in ((f, getattr(cfg, f)) for f in cfg.__dataclass_fields__)},
+           "t0_sim_s": run.t0_sim_s, "duration_s": run.duration_s,
+           "logs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.logs.items()},
+           "tlogs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.tlogs.items()},
+           "monitor_url": run.monitor_url,
+           "relay_point": run.relay_point, "statuses": run.statuses, "wall_s": run.wall_s,
+           "sim_rate": run.sim_rate, "summaries": run.summaries}
+    (cfg.out_dir / "run.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
+
+
+def load_run(out_dir: Path) -> MissionRun:
+    """A finished mission rebuilt from its folder (to re-make its report)."""
+    from gcs_bridge.urban import load_default_map
+
+    try:
+        doc = json.loads((out_dir / "run.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise MissionError(f"{out_dir}: no readable run.json ({exc})") from None
+    c = dict(doc["config"])
+    for k in ("table_path", "out_dir", "params_path", "monitor_shot"):
+        if c.get(k) is not None:
+            c[k] = Path(c[k])
+    c["out_dir"] = out_dir
+    c["gcs_xyz"] = tuple(c["gcs_xyz"])
+    c["extra_companion_args"] = tuple(c.get("extra_companion_args", ()))
+    cfg = MissionConfig(**c)
+    from companion.params import default_params_path
+
+    params = load_params(cfg.params_path or default_params_path())
+    route = load_case_route(cfg.case)
+    truth = TruthTail(out_dir / "logs" / "truth.jsonl", route, load_default_map(),
+                      params.feasible.r_com_max_m, params.feasible.convoy_antenna_height_m,
+                      params.nmpc.ts_s, tuple(s for _, s in FOLLOWERS))
+    truth.t0_s, truth.end_s = float(doc["t0_sim_s"]), float(doc["duration_s"])
+    truth.poll()
+    return MissionRun(cfg, params, float(doc["t0_sim_s"]), float(doc["duration_s"]), truth,
+                      logs={k: out_dir / v for k, v in doc["logs"].items()},
+                      tlogs={k: out_dir / v for k, v in doc["tlogs"].items()},
+                      monitor_url=doc.get("monitor_url", ""),
+                      relay_point=doc.get("relay_point"), statuses=doc.get("statuses", {}),
+                      wall_s=float(doc.get("wall_s", 0.0)),
+                      sim_rate=float(doc.get("sim_rate", 0.0)),
+                      summaries=doc.get("summaries", {}))
 
 
 def with_case(cfg: MissionConfig, case: str, guidance: str, out_dir: Path) -> MissionConfig:

@@ -19,6 +19,8 @@ from pathlib import Path
 from sim.mission_procs import MissionError, script
 
 DEFAULT_CACHE = Path("build/tables")
+# the name docs/tables.md builds the default map's table under: reused when its hashes match
+ADOPT = "delfshaven.tbl"
 
 
 def cached_table_path(params_path: Path, cache_dir: Path = DEFAULT_CACHE) -> Path:
@@ -56,12 +58,11 @@ def ensure_table(params_path: Path, cache_dir: Path = DEFAULT_CACHE, workers: in
         if progress:
             print(f"orbit table: reusing {path} (same map and parameter hashes)", flush=True)
         return path
-    for other in sorted(cache_dir.glob("*.tbl")) if cache_dir.is_dir() else []:
-        if other != path and table_ok(other, params_path) is None:  # built by hand: adopt it
-            if progress:
-                print(f"orbit table: reusing {other} (same map and parameter hashes)",
-                      flush=True)
-            return other
+    other = cache_dir / ADOPT
+    if table_ok(other, params_path) is None:  # built by hand with the documented command
+        if progress:
+            print(f"orbit table: reusing {other} (same map and parameter hashes)", flush=True)
+        return other
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}.tbl")
     if progress:

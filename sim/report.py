@@ -127,12 +127,14 @@ def sitl_result(run: MissionRun, orbits: Any | None = None) -> SimResult:
 
 
 def table2(result: SimResult, run: MissionRun, umap: Any) -> dict[str, Any]:
-    """Table II figures of the run: from :mod:`sim.metrics`, with the out-of-communication
-    counts from the mission's own ground truth (the exact LOS test, sampled every Ts)."""
+    """Table II figures of the run (:func:`sim.metrics.table2_row`), with the in/out of
+    communication flags of the mission's own ground-truth sampling (the same exact test)."""
     sm = importlib.import_module("sim.metrics")  # the NMPC area's metrics (shared)
-    out = dict(sm.table2_row(result, umap, run.params))
-    per, both = run.truth.out_counts()
-    out["out_of_comm"] = [*per, both]
+    s = run.truth.samples
+    vis: Any = np.array([s.in_comm.get(sid, []) for _, sid in FOLLOWERS], dtype=bool)
+    if vis.shape != result.states.shape[:2]:
+        vis = None  # (a short or torn truth log): let the metrics recompute them
+    out: dict[str, Any] = sm.table2_row(result, umap, run.params, visible=vis)
     return out
 
 
@@ -178,6 +180,8 @@ def markdown(doc: dict[str, Any]) -> str:
         rp = doc["relay_point"]
         lines.append(f"- relay UAV loiter point ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
                      f"{rp['height_m']:.0f} m, radius {rp['radius_m']:.0f} m")
+    for note in doc.get("notes", []):
+        lines.append(f"- note: {note}")
     lines += ["", "## Files", ""]
     for what, rel in doc.get("files", {}).items():
         lines.append(f"- {what}: `{rel}`")
@@ -191,9 +195,18 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
 
     out = run.config.out_dir
     umap = load_default_map()
-    with OrbitTable.load(run.config.table_path) as table:
-        result = sitl_result(run, table)
+    sc = importlib.import_module("sim.scenarios")
+    # scored as the kinematic runs are: against the exact orbits at the true convoy positions
+    result = sitl_result(run, sc.exact_orbits(umap, run.params))
+    with OrbitTable.load(run.config.table_path) as table:  # what the companions flew to
+        lk = table.lookup(result.convoy_xy_m)
+        d = np.hypot(*(lk.centre_xy_m - result.orbit_centre_xy_m).T)
+        dh = np.abs(lk.height_m - result.orbit_height_m)
     metrics = table2(result, run, umap)
+    ok = np.isfinite(d) & np.isfinite(dh)
+    metrics["table_vs_exact"] = {
+        "centre_m_mean": float(d[ok].mean()) if ok.any() else None,
+        "height_m_mean": float(dh[ok].mean()) if ok.any() else None}
     np.savez_compressed(out / "samples.npz", t_s=result.t_s, convoy_xy_m=result.convoy_xy_m,
                         states=result.states, commands=result.commands,
                         orbit_centre_xy_m=result.orbit_centre_xy_m,
@@ -203,14 +216,19 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         files[f"log {k}"] = str(pth.relative_to(out))
     for k, pth in run.tlogs.items():
         files[f"tlog {k}"] = str(pth.relative_to(out))
+    notes = []
     if plots:
-        files.update(_plots(result, umap, run, out / "plots"))
+        try:
+            files.update(_plots(result, umap, run, out / "plots"))
+        except Exception as exc:  # no picture must cost the figures
+            notes.append(f"plots not made: {exc.__class__.__name__}: {exc}")
     doc = {
         "run": _run_doc(run),
         "metrics": metrics,
         "companions": run.summaries,
         "relay_point": run.relay_point,
         "files": files,
+        "notes": notes,
     }
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc))

@@ -93,7 +93,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("case", help="case1, case2, case3, a route file (CSV/GeoJSON), or 'all'")
+    p.add_argument("case", nargs="?", default=None,
+                   help="case1, case2, case3, a route file (CSV/GeoJSON), or 'all'")
+    p.add_argument("--report-from", default=None, metavar="DIR",
+                   help="do not fly: re-make the report of the finished mission in DIR")
     p.add_argument("--guidance", choices=["nmpc", "lvfg"], default="nmpc")
     p.add_argument("--out", default=None,
                    help="report folder (default build/missions/CASE-GUIDANCE-PERSONALITY; "
@@ -164,6 +167,12 @@ def print_metrics(doc: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     from sim.mission_procs import MissionError
 
+    if args.report_from:
+        return _remake(Path(args.report_from), plots=not args.no_plots)
+    if args.case is None:
+        print("relay-sim mission: give a CASE (case1, case2, case3, a route file, all) or "
+              "--report-from DIR", file=sys.stderr)
+        return 2
     try:
         params_path, table = resolve_inputs(args)
         if args.case == "all":
@@ -181,6 +190,21 @@ def run(args: argparse.Namespace) -> int:
         return 130
     print_metrics(doc)
     print(f"report: {out}/report.md (metrics.json, plots/, logs/, tlogs/)")
+    return 0
+
+
+def _remake(folder: Path, plots: bool) -> int:
+    from sim.mission import load_run
+    from sim.mission_procs import MissionError
+    from sim.report import write_report
+
+    try:
+        doc = write_report(load_run(folder), plots=plots)
+    except (MissionError, ValueError, OSError) as exc:
+        print(f"relay-sim mission: {exc}", file=sys.stderr)
+        return 1
+    print_metrics(doc)
+    print(f"report: {folder}/report.md")
     return 0
 
 
