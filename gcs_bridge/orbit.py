@@ -25,6 +25,7 @@ from companion.datatypes import Orbit, OrbitLookup
 from companion.params import Params
 
 from . import feasible_kernels as K
+from . import orbit_kernels
 from .feasible import MODES, index_args, n_sections, run_threaded, section_tables
 from .urban import UrbanMap
 
@@ -126,7 +127,7 @@ def desired_orbits(
     skip = code != 0
     fp, op = params.feasible, params.orbit
     centre = K.CENTRE_INSCRIBED if op.centre == "inscribed" else K.CENTRE_MEAN
-    kernel: Any = K.orbits_batch
+    kernel: Any = orbit_kernels.orbits_batch
     args = (
         np.where(finite[:, None], pts, 0.0), skip, fp.convoy_antenna_height_m,
         fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode], op.h_min_m,
@@ -134,7 +135,7 @@ def desired_orbits(
         *section_tables(n_sections(fp.azimuth_step_deg)), *index_args(umap), umap.index.cell_hmax,
     )
     if workers > 1 and n_pos > 64:
-        out, kcode = run_threaded(K.orbits_batch_par, args, workers)
+        out, kcode = run_threaded(orbit_kernels.orbits_batch_par, args, workers)
     else:
         out, kcode = kernel(*args)
     code = np.where(skip, code, kcode)
