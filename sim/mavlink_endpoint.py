@@ -221,7 +221,8 @@ class Telemetry:
         if target not in (None, 0, self.v.cfg.system_id):
             return
         if kind == "HEARTBEAT":
-            if (msg.type != mav.MAV_TYPE_GCS and msg.autopilot == mav.MAV_AUTOPILOT_INVALID) or msg.type == mav.MAV_TYPE_GCS:
+            # a GCS or companion (anything that is not an autopilot) says it is alive
+            if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
                 self.v.last_gcs_heartbeat_s = self.v.t_s
             return
         if kind == "PARAM_REQUEST_READ":

@@ -25,7 +25,7 @@ from typing import Any
 
 from companion import messages
 from sim.autopilot.core import Personality, Vehicle, VehicleConfig
-from sim.fdm import FdmError
+from sim.fdm import FdmError, FdmState
 from sim.mavlink_endpoint import MavlinkEndpoint, Telemetry
 
 DT_S = 1.0 / 60.0  # autopilot/world tick (JSBSim runs two 1/120 s steps per tick)
@@ -160,6 +160,11 @@ class World:
             if self._pub is not None and t >= self._next_clock_s:
                 self._next_clock_s = t + CLOCK_PERIOD_S
                 self._pub.put(messages.encode_sim_clock(t))
+
+    def states(self) -> list[FdmState]:
+        """Ground truth of every vehicle, read consistently (safe from any thread)."""
+        with self._lock:
+            return [sv.vehicle.state() for sv in self.vehicles]
 
     def _pace(self) -> None:
         if self.speedup is None:
