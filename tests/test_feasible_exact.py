@@ -72,3 +72,35 @@ def test_non_finite_points_are_not_feasible(params):
     assert exact_visible(m, np.array([0.0, 0.0, 2.0]), pts, 300.0).tolist() == [False, False, True]
     fa = FeasibleArea.build(m, (0.0, 0.0), params)
     assert fa.contains(pts).tolist() == [False, False, True]
+
+
+def test_courtyard_hole_walls_block_from_inside(params):
+    """A convoy in the courtyard of a building with a hole: the hole's walls face it."""
+    from shapely.geometry import Polygon
+
+    from gcs_bridge.orbit import desired_orbit
+    from gcs_bridge.urban.synthetic import polygon_map
+
+    ring = [(-40, -40), (40, -40), (40, 40), (-40, 40)]
+    hole = [(-10, -10), (-10, 10), (10, 10), (10, -10)]
+    m = polygon_map([(Polygon(ring, [hole]), 20.0)], bounds=(-400, -400, 400, 400))
+    c = np.array([0.0, 0.0, params.feasible.convoy_antenna_height_m])
+    pts = np.array([
+        [5.0, 0.0, 1.0],     # in the courtyard: visible
+        [30.0, 0.0, 10.0],   # inside the building: blocked
+        [60.0, 0.0, 30.0],   # behind the courtyard wall, under its shadow line: blocked
+        [60.0, 0.0, 120.0],  # above the shadow line (2 + 18 * 60 / 10 = 110): visible
+    ])
+    want = [True, False, False, True]
+    assert exact_visible(m, c, pts, 300.0).tolist() == want
+    for mode in ("ray", "sector"):
+        assert FeasibleArea.build(m, (0.0, 0.0), params, mode=mode).contains(pts).tolist() == want
+    rng = np.random.default_rng(1)
+    sample = rng.uniform([-80, -80, 0], [80, 80, 200], size=(3000, 3))
+    ex = exact_visible(m, c, sample, 300.0)
+    ap = FeasibleArea.build(m, (0.0, 0.0), params, mode="sector").contains(sample)
+    assert not np.any(ap & ~ex) and np.mean(ap == ex) > 0.99
+    o = desired_orbit(m, (0.0, 0.0), params)
+    # a 45 m circle over a 20 m courtyard needs the 18 m walls' shadow cone to open to 45 m:
+    # h >= 2 + 18 * (45 + |offset|) / 10
+    assert o.ok and o.height_m >= 2 + 18 * 45 / 10
