@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from sim.autopilot.core import VehicleConfig
 from sim.autopilot.px4 import AUTO_LOITER, AUTO_RTL, AUTO_TAKEOFF, MODE_OFFBOARD, px4_mode
 from sim.world import World
-from tests.emulator_link import Link
+from tests.emulator_link import Link, angle_diff_deg
 
 A, TEMP, DENIED = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_TEMPORARILY_REJECTED, mav.MAV_RESULT_DENIED
 
@@ -175,3 +175,25 @@ def test_com_of_loss_t_is_a_parameter(air: Link) -> None:
     assert air.pump_until(lambda: air.mode() == AUTO_RTL, 5.0)
     assert 2.3 < air.w.t_s - t_stop < 3.7
     assert air.w.states()[0].airspeed_m_s > 10.0
+
+
+def test_offboard_position_velocity_setpoint_follows_the_line(air: Link) -> None:
+    # a line through (north 0, east 300) heading east (velocity 20 m/s east), local NED
+    mask_pos_vel = 0b110111000000  # position + velocity, no accel/yaw
+    def send() -> None:
+        air.mav.set_position_target_local_ned_send(0, air.sysid, 1, mav.MAV_FRAME_LOCAL_NED,
+                                                   mask_pos_vel, 0.0, 300.0, -110.0,
+                                                   0.0, 20.0, 0.0, 0, 0, 0, 0, 0)
+    for _ in range(10):
+        send()
+        air.pump(0.1)
+    assert _offboard_mode(air) == A
+    for _ in range(400):
+        send()
+        air.pump(0.1)
+    v = air.w.vehicles[0].vehicle
+    g = air.last("GLOBAL_POSITION_INT")
+    n, _e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+    assert abs(n) < 15.0  # on the line (north = 0)...
+    assert abs(angle_diff_deg(air.cog_deg(), 90.0)) < 8.0  # ...flying east along it
+    assert abs(air.rel_alt_m() - 110.0) < 5.0
