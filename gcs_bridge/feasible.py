@@ -211,6 +211,24 @@ class FeasibleArea:
         cx, cy = self.convoy_xy_m
         return np.column_stack([cx + rr * np.cos(ang), cy + rr * np.sin(ang)])
 
+    def vertical_section(self, azimuth_rad: float, ds_m: float = 0.5) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The paper's 2-D section (Fig. 3a) nearest ``azimuth_rad``: horizontal distances
+        ``s`` and, at each, the lowest and highest feasible heights (``floor > ceil`` where
+        nothing is; the floor is 0 before the first building)."""
+        k = int(np.floor(azimuth_rad / self.step_rad + 0.5)) % self.n
+        s = np.arange(0.0, self.r_com_max_m + ds_m, ds_m)
+        za = self.antenna_m
+        ceil = za + np.sqrt(np.clip(self.r_com_max_m**2 - s**2, 0.0, None))
+        a, h = self.blk_a_m[k], self.blk_h_m[k]
+        live = np.isfinite(a)
+        slope = np.zeros_like(s)
+        for ak, hk in zip(a[live], h[live]):
+            slope = np.where(s > ak, np.maximum(slope, (hk - za) / ak), slope)
+        floor = np.where(slope > 0, za + s * slope, 0.0)
+        if self.inside_building >= 0:
+            floor = np.full_like(s, np.inf)
+        return s, floor, ceil
+
     def cross_section(self, h_m: float) -> Polygon:
         """The horizontal cross-section X_CF^h as a shapely polygon (may be empty)."""
         v = self.cross_section_vertices(h_m)

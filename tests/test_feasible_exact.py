@@ -104,3 +104,15 @@ def test_courtyard_hole_walls_block_from_inside(params):
     # a 45 m circle over a 20 m courtyard needs the 18 m walls' shadow cone to open to 45 m:
     # h >= 2 + 18 * (45 + |offset|) / 10
     assert o.ok and o.height_m >= 2 + 18 * 45 / 10
+
+
+def test_vertical_section_matches_contains(params):
+    m = box_map([(10.0, -50.0, 12.0, 50.0, 20.0)], bounds=(-400, -400, 400, 400))
+    fa = FeasibleArea.build(m, (0.0, 0.0), params)
+    s, floor, ceil = fa.vertical_section(0.0)
+    i = np.searchsorted(s, 30.0)
+    assert floor[i] == pytest.approx(2.0 + 18.0 * s[i] / 10.0)
+    assert floor[np.searchsorted(s, 5.0)] == 0.0
+    assert ceil[0] == pytest.approx(302.0)
+    pts = np.column_stack([s[i] * np.ones(3), np.zeros(3), [floor[i] - 0.1, floor[i] + 0.1, ceil[i] + 0.1]])
+    assert fa.contains(pts).tolist() == [False, True, False]

@@ -147,16 +147,29 @@ def _print_text(r: dict[str, Any]) -> None:
 
 
 def draw(umap: UrbanMap, xy: tuple[float, float], params: Params, o: DesiredOrbit, out: Path) -> None:
+    """Top view (buildings by height, range, cross-section at h_d, orbit) and the vertical
+    section from the convoy through the orbit centre (the paper's Fig. 3a)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    fig, (ax, av) = plt.subplots(1, 2, figsize=(14, 7), dpi=100, gridspec_kw={"width_ratios": [1.1, 1]})
+    area = FeasibleArea.build(umap, xy, params, mode="sector")
+    _top_view(fig, ax, umap, xy, params, o, area)
+    _side_view(av, umap, xy, params, o, area)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def _top_view(fig: Any, ax: Any, umap: UrbanMap, xy: tuple[float, float], params: Params,
+              o: DesiredOrbit, area: FeasibleArea) -> None:
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
     from matplotlib.patches import Polygon as MplPolygon
 
     r = params.feasible.r_com_max_m
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
     patches, heights = [], []
     x0, y0, x1, y1 = xy[0] - r - 20, xy[1] - r - 20, xy[0] + r + 20, xy[1] + r + 20
     for b in umap.buildings:
@@ -172,14 +185,14 @@ def draw(umap: UrbanMap, xy: tuple[float, float], params: Params, o: DesiredOrbi
     fig.colorbar(pc, ax=ax, shrink=0.7, label="building height (m)")
     ax.add_patch(Circle(xy, r, fill=False, ls=":", color="tab:blue", lw=0.8, label=f"range {r:.0f} m"))
     if o.ok:
-        area = FeasibleArea.build(umap, xy, params, mode="sector")
         v = area.cross_section_vertices(o.height_m)
         ax.add_patch(MplPolygon(v, closed=True, facecolor="tab:green", alpha=0.25, edgecolor="tab:green",
                                 lw=0.8, label=f"feasible cross-section at h_d = {o.height_m:.1f} m"))
         ax.add_patch(Circle((o.centre_x_m, o.centre_y_m), o.radius_m, fill=False, color="tab:red", lw=2,
                             label=f"orbit r = {o.radius_m:.0f} m"))
         ax.plot(o.centre_x_m, o.centre_y_m, "+", color="tab:red", ms=10)
-        title = f"orbit at {o.height_m:.1f} m, centre ({o.centre_x_m:.0f}, {o.centre_y_m:.0f})"
+        ax.plot([xy[0], o.centre_x_m], [xy[1], o.centre_y_m], "--", color="tab:purple", lw=0.8)
+        title = f"orbit at {o.height_m:.1f} m, centre ({o.centre_x_m:.0f}, {o.centre_y_m:.0f}) [{params.orbit.centre}]"
     else:
         title = f"no orbit: {o.reason}"
     ax.plot(*xy, "^", color="tab:orange", ms=9, label="convoy")
@@ -190,6 +203,38 @@ def draw(umap: UrbanMap, xy: tuple[float, float], params: Params, o: DesiredOrbi
     ax.set_ylabel("y north (m)")
     ax.set_title(title, fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+
+
+def _side_view(av: Any, umap: UrbanMap, xy: tuple[float, float], params: Params, o: DesiredOrbit,
+               area: FeasibleArea) -> None:
+    from shapely.geometry import LineString
+
+    dx, dy = (o.centre_x_m - xy[0], o.centre_y_m - xy[1]) if o.ok else (1.0, 0.0)
+    az = math.atan2(dy, dx) if math.hypot(dx, dy) > 0.5 else 0.0
+    s, floor, ceil = area.vertical_section(az)
+    r = params.feasible.r_com_max_m
+    av.fill_between(s, np.minimum(floor, ceil), ceil, where=floor <= ceil, color="tab:green", alpha=0.25,
+                    label="feasible (this section)")
+    ray = LineString([xy, (xy[0] + r * math.cos(az), xy[1] + r * math.sin(az))])
+    for i in umap.tree.query(ray, predicate="intersects"):
+        b = umap.buildings[int(i)]
+        inter = b.polygon.intersection(ray)
+        for g in getattr(inter, "geoms", [inter]):
+            c = np.asarray(g.coords) if hasattr(g, "coords") and not g.is_empty else np.empty((0, 2))
+            if len(c) >= 2:
+                d = np.hypot(c[:, 0] - xy[0], c[:, 1] - xy[1])
+                av.bar(d.min(), b.height_m, width=max(d.max() - d.min(), 0.3), align="edge", color="0.45")
+    av.plot([0], [params.feasible.convoy_antenna_height_m], "^", color="tab:orange", ms=9, label="convoy antenna")
+    if o.ok:
+        dc = math.hypot(dx, dy)
+        av.hlines(o.height_m, max(dc - o.radius_m, 0.0), dc + o.radius_m, color="tab:red", lw=3,
+                  label=f"orbit (h_d {o.height_m:.1f} m)")
+        av.axhline(o.tallest_building_m + params.orbit.eps2_m, color="tab:red", ls=":", lw=0.8,
+                   label="tallest building in range + eps2")
+    top = max(o.height_m * 1.6 if o.ok else 0.0, umap.max_height_m * 2.5, 80.0)
+    av.set_xlim(0, r)
+    av.set_ylim(0, min(top, r))
+    av.set_xlabel(f"distance from the convoy along azimuth {math.degrees(az):.1f} deg (m)")
+    av.set_ylabel("height above the street (m)")
+    av.set_title("vertical section through the convoy and the orbit centre", fontsize=10)
+    av.legend(loc="upper right", fontsize=8)
