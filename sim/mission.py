@@ -66,6 +66,7 @@ class MissionConfig:
     progress: bool = True
     extra_companion_args: tuple[str, ...] = ()
     startup_timeout_s: float = 90.0
+    overrides: tuple[str, ...] = ()  # SECTION.KEY=VALUE (sim.mission_params)
     monitor_shot: Path | None = None  # PNG of the operator monitor taken mid-mission
     shot_at_s: float | None = None  # mission time of the picture (default: 60% through)
     # the world's pace until every process is up: slow, so that the few wall seconds the
@@ -236,6 +237,14 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
 
     wall0 = time.monotonic()
     params_path = cfg.params_path or default_params_path()
+    if cfg.overrides:
+        from sim.mission_params import apply_overrides
+
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            params_path = apply_overrides(params_path, cfg.overrides, cfg.out_dir / "params.toml")
+        except ValueError as exc:
+            raise MissionError(str(exc)) from None
     params = load_params(params_path)
     umap = load_default_map()
     route = load_case_route(cfg.case)
@@ -465,10 +474,13 @@ def load_run(out_dir: Path) -> MissionRun:
     c["out_dir"] = out_dir
     c["gcs_xyz"] = tuple(c["gcs_xyz"])
     c["extra_companion_args"] = tuple(c.get("extra_companion_args", ()))
+    c["overrides"] = tuple(c.get("overrides", ()))
     cfg = MissionConfig(**c)
     from companion.params import default_params_path
 
-    params = load_params(cfg.params_path or default_params_path())
+    own = out_dir / "params.toml"  # the mission's own file when it had --set overrides
+    params = load_params(own if cfg.overrides and own.is_file()
+                         else cfg.params_path or default_params_path())
     route = load_case_route(cfg.case)
     truth = TruthTail(out_dir / "logs" / "truth.jsonl", route, load_default_map(),
                       params.feasible.r_com_max_m, params.feasible.convoy_antenna_height_m,

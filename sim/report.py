@@ -159,6 +159,7 @@ def markdown(doc: dict[str, Any]) -> str:
         "real time",
         f"- samples every Ts = {doc['run']['ts_s']} s; ground truth from the JSBSim world, "
         "out of communication by the exact LOS + range test",
+        f"- parameters: {', '.join(cfg.get('overrides') or []) or 'as in the parameter file'}",
         "",
         "| metric | this run | paper (same method) |",
         "|---|---|---|",
@@ -241,7 +242,7 @@ def _run_doc(run: MissionRun) -> dict[str, Any]:
             "wind": cfg.wind, "speedup": cfg.speedup, "duration_s": run.duration_s,
             "t0_sim_s": run.t0_sim_s, "ts_s": run.params.nmpc.ts_s, "wall_s": run.wall_s,
             "sim_rate": run.sim_rate, "monitor_url": run.monitor_url,
-            "table": str(cfg.table_path)}
+            "table": str(cfg.table_path), "overrides": list(cfg.overrides)}
 
 
 def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:

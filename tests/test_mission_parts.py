@@ -223,6 +223,15 @@ def test_cli_rejects_a_bad_table_and_an_unknown_case(tmp_path: Path) -> None:
         load_case_route(str(tmp_path / "nope.csv"))
 
 
+def test_report_from_a_folder_without_a_run_is_refused(tmp_path: Path) -> None:
+    res = subprocess.run([PY, "-m", "sim.cli", "mission", "--report-from", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1 and "no readable run.json" in res.stderr
+    res = subprocess.run([PY, "-m", "sim.cli", "mission"], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 2 and "give a CASE" in res.stderr
+
+
 def test_markdown_puts_the_paper_beside_the_run() -> None:
     from sim.report import markdown, table2_side_by_side
 
@@ -236,3 +245,22 @@ def test_markdown_puts_the_paper_beside_the_run() -> None:
     assert "| out of comm., UAV1/UAV2 (both) | 1/2 (0) | 1/1 (0) |" in md
     side = table2_side_by_side({("case1", "nmpc"): doc["metrics"]})
     assert "3.25 (5.11)" in side and "- (10.51)" in side
+
+
+def test_param_overrides_write_a_valid_file_and_refuse_bad_ones(tmp_path: Path, root: Path) -> None:
+    from companion.params import load_params
+    from sim.mission_params import apply_overrides, parse_override
+
+    base = root / "params" / "default.toml"
+    out = apply_overrides(base, ["uav.tau_v_s=1.33", "nmpc.max_iter=12"], tmp_path / "p.toml")
+    p = load_params(out)
+    assert p.uav.tau_v_s == pytest.approx(1.33) and p.nmpc.max_iter == 12
+    assert p.uav.tau_wchi_s == load_params(base).uav.tau_wchi_s  # the rest untouched
+    with pytest.raises(ValueError, match=r"SECTION\.KEY=VALUE"):
+        parse_override("tau_v_s=1")
+    with pytest.raises(ValueError, match="shapes the orbit table"):
+        parse_override("orbit.r_d_m=60")
+    with pytest.raises(ValueError, match="no key 'tau_x' in \\[uav\\]"):
+        apply_overrides(base, ["uav.tau_x=1"], tmp_path / "q.toml")
+    with pytest.raises(ValueError, match=r"--set uav\.tau_v_s=fast"):
+        apply_overrides(base, ["uav.tau_v_s=fast"], tmp_path / "r.toml")

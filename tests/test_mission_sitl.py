@@ -113,6 +113,26 @@ def test_mission_ardupilot(mission_inputs: tuple[str, Path], tmp_path: Path) -> 
     _check_run(run, tmp_path / "ardupilot")
     assert run.monitor_url.startswith("http://127.0.0.1:")
     assert run.relay_point is not None and math.isfinite(float(run.relay_point["height_m"]))
+    # the report: Table II figures through sim.metrics, scored against the exact orbits
+    from sim.report import write_report
+
+    doc = write_report(run, plots=False)
+    m = doc["metrics"]
+    assert m["samples"] == len(run.truth.samples.t_s)
+    assert m["out_of_comm"] == [*run.truth.out_counts()[0], run.truth.out_counts()[1]]
+    for key in ("orbit_distance_m", "height_m", "angular_separation_deg", "u_v_effort_m",
+                "u_chi_effort_rad", "u_gamma_effort_rad"):
+        assert math.isfinite(m[key]), key
+    assert m["u_chi_effort_rad"] > 0.0  # the companions' commands made it into the figures
+    saved = json.loads((tmp_path / "ardupilot" / "metrics.json").read_text())
+    assert saved["metrics"]["samples"] == m["samples"]
+    assert "| orbit distance" in (tmp_path / "ardupilot" / "report.md").read_text()
+    # the run can be rebuilt from its folder (relay-sim mission --report-from)
+    from sim.mission import load_run
+
+    again = load_run(tmp_path / "ardupilot")
+    assert again.truth.samples.t_s == run.truth.samples.t_s
+    assert again.t0_sim_s == run.t0_sim_s
 
 
 def test_mission_px4(mission_inputs: tuple[str, Path], tmp_path: Path) -> None:

@@ -57,6 +57,16 @@ def _xyz(text: str) -> tuple[float, float, float]:
     return (v[0], v[1], v[2] if len(v) == 3 else 10.0)
 
 
+def _override(text: str) -> str:
+    from sim.mission_params import parse_override
+
+    try:
+        parse_override(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -79,6 +89,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=_positive, default=None,
                    help="mission seconds to fly (default: the whole route)")
     p.add_argument("--params", default=None, help="TOML parameters (default params/default.toml)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   dest="overrides", type=_override,
+                   help="override one parameter for this mission, e.g. uav.tau_v_s=1.33 "
+                        "(repeatable; not the sections the orbit table depends on)")
     p.add_argument("--table", default=None,
                    help="orbit table (default: build/tables cache for the default map)")
     p.add_argument("--gcs", type=_xyz, default=(20.0, 30.0, 10.0), metavar="X,Y[,Z]",
@@ -116,7 +130,8 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         speedup=1.0 if args.realtime else args.speedup, duration_s=args.duration,
         gcs_xyz=args.gcs, relay=not args.no_relay, monitor=not args.no_monitor,
         monitor_port=args.monitor_port, progress=not args.quiet,
-        monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None)
+        monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None,
+        overrides=tuple(args.overrides))
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
