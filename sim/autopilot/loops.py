@@ -159,7 +159,7 @@ class InnerLoops:
         # roll: P on angle + rate damping + slow integrator for the propeller torque
         e_roll = bank_dem - st.roll_rad
         self._i_roll = clip(self._i_roll + 3.0 * e_roll * dt, -0.4, 0.4)
-        aileron = sc * (4.0 * e_roll - 0.15 * st.p_rad_s) + self._i_roll
+        aileron = sc * (4.0 * e_roll - 0.25 * st.p_rad_s) + self._i_roll
 
         # pitch (elevator positive = nose down): P + q damping + integrator + turn comp.
         self.last_pitch_dem_rad = pitch_dem
