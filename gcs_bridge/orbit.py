@@ -14,9 +14,8 @@ boundary (chords and radial steps of the section polygon), so it lies inside the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -108,11 +107,13 @@ def _reason_text(code: int, res: DesiredOrbits, i: int) -> str:
 
 def desired_orbits(
     umap: UrbanMap, xy: FloatArray, params: Params, workers: int = 1, mode: str = "sector",
-    allow_outside: bool = False,
+    allow_outside: bool = False, progress: Callable[[int, int], None] | None = None,
+    chunk: int = 20_000,
 ) -> DesiredOrbits:
     """Desired orbits for (N, 2) convoy positions (street level, local metres), on
     ``workers`` threads. Positions outside the map's bounds get ``ok=False`` unless
-    ``allow_outside`` (the map knows no buildings there)."""
+    ``allow_outside`` (the map knows no buildings there). ``progress(done, total)`` is
+    called after every ``chunk`` positions (the work is chunked only when it is given)."""
     pts = np.ascontiguousarray(np.asarray(xy, dtype=float).reshape(-1, 2))
     n_pos = len(pts)
     code = np.zeros(n_pos, dtype=np.int64)
@@ -127,17 +128,24 @@ def desired_orbits(
     skip = code != 0
     fp, op = params.feasible, params.orbit
     centre = K.CENTRE_INSCRIBED if op.centre == "inscribed" else K.CENTRE_MEAN
-    kernel: Any = orbit_kernels.orbits_batch
-    args = (
-        np.where(finite[:, None], pts, 0.0), skip, fp.convoy_antenna_height_m,
-        fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode], op.h_min_m,
-        op.h_max_m, fp.height_step_m, op.eps2_m, op.r_d_m, centre,
+    safe = np.where(finite[:, None], pts, 0.0)
+    rest = (
+        fp.convoy_antenna_height_m, fp.r_com_max_m, n_sections(fp.azimuth_step_deg), MODES[mode],
+        op.h_min_m, op.h_max_m, fp.height_step_m, op.eps2_m, op.r_d_m, centre,
         *section_tables(n_sections(fp.azimuth_step_deg)), *index_args(umap), umap.index.cell_hmax,
     )
-    if workers > 1 and n_pos > 64:
-        out, kcode = run_threaded(orbit_kernels.orbits_batch_par, args, workers)
-    else:
-        out, kcode = kernel(*args)
+    out = np.full((n_pos, 5), np.nan)
+    kcode = np.zeros(n_pos, dtype=np.int64)
+    step = chunk if progress is not None else max(n_pos, 1)
+    for lo in range(0, n_pos, step):
+        hi = min(lo + step, n_pos)
+        args = (np.ascontiguousarray(safe[lo:hi]), np.ascontiguousarray(skip[lo:hi]), *rest)
+        if workers > 1 and hi - lo > 64:
+            out[lo:hi], kcode[lo:hi] = run_threaded(orbit_kernels.orbits_batch_par, args, workers)
+        else:
+            out[lo:hi], kcode[lo:hi] = orbit_kernels.orbits_batch(*args)
+        if progress is not None:
+            progress(hi, n_pos)
     code = np.where(skip, code, kcode)
     ok = code == K.OK
     return DesiredOrbits(pts, out[:, :2], out[:, 2], out[:, 3], ok, code, out[:, 4], params)

@@ -88,8 +88,12 @@ def test_batched_equals_single_and_threads(umap, params):
     xy = np.vstack([street_positions(umap, 80, rng), [[500.0, 300.0], [-50.0, 10.0]]])
     one = desired_orbits(umap, xy, params, workers=1)
     two = desired_orbits(umap, xy, params, workers=2)
+    seen = []
+    chunked = desired_orbits(umap, xy, params, workers=2, chunk=25, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(25, 82), (50, 82), (75, 82), (82, 82)]
     for f in ("centre_xy_m", "height_m", "ok", "reason_code"):
         np.testing.assert_array_equal(getattr(one, f), getattr(two, f))
+        np.testing.assert_array_equal(getattr(one, f), getattr(chunked, f))
     for i in (0, 7, 80, 81):
         s = desired_orbit(umap, xy[i], params)
         assert s.ok == one[i].ok and s.reason == one[i].reason
