@@ -288,8 +288,8 @@ class OrbitTable:
         self._hi_y = self.grid.ny + 1.0
         self._vec: dict[int, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         # Scalar path (few positions): plain Python on the mapped bytes, byte offsets.
-        self._col_l: list[int] = [0, *col.tolist(), 0]
-        self._row_l: list[int] = [0, *row.tolist(), 0]
+        self._col_b: list[int] = [0, *(self._rec_off + 16 * col).tolist(), 0]
+        self._row_b: list[int] = [0, *(16 * row).tolist(), 0]
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -457,22 +457,20 @@ class OrbitTable:
 
     def _lookup_scalar(self, xy: FloatArray) -> OrbitLookup:
         inv, sx, sy, hx, hy = self._inv, self._shift_x, self._shift_y, self._hi_x, self._hi_y
-        k, col, row, buf = self.height_inflate_std, self._col_l, self._row_l, self._buf
-        r_off, m_off = self._rec_off, self._mask_off
+        k, col, row, buf = self.height_inflate_std, self._col_b, self._row_b, self._buf
         out: list[float] = []
         for x, y in xy.tolist():
             gx = x * inv - sx
             gy = y * inv - sy
             if 1.0 <= gx < hx and 1.0 <= gy < hy:  # False for NaN
-                f = col[int(gx)] + row[int(gy)]
-                if buf[m_off + f]:
-                    dx, dy, h, s = _UNPACK4(buf, r_off + 16 * f)
-                    out += (x + dx, y + dy, h + s * k, s)
-                    continue
-            out += _NAN4
+                # masked records are all NaN (checked at load), so they come out NaN
+                dx, dy, h, s = _UNPACK4(buf, col[int(gx)] + row[int(gy)])
+                out += (x + dx, y + dy, h + s * k, s)
+            else:
+                out += _NAN4
         a = np.array(out, dtype=np.float64).reshape(-1, 4)
         std = a[:, 3]
-        valid: BoolArray = std == std  # std is NaN exactly where invalid (checked at load)
+        valid: BoolArray = std == std  # std is NaN exactly where invalid
         return OrbitLookup(a[:, :2], a[:, 2], std, valid)
 
     def lookup_raw(self, xy_m: NDArray[np.float64]) -> tuple[FloatArray, BoolArray, FloatArray]:

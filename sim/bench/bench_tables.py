@@ -22,6 +22,14 @@ from companion.params import load_default_params
 OUT = Path("build/bench/tables_default.tbl")
 
 
+def _cpu_s() -> float:
+    import resource
+
+    a = resource.getrusage(resource.RUSAGE_SELF)
+    b = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def _lookup_us(table: OrbitTable, n: int, rng: np.random.Generator) -> float:
     b = table.bounds_m
     q = rng.uniform(b[:2], b[2:], (n, 2))
@@ -38,7 +46,9 @@ def run(quick: bool) -> dict[str, Any]:
     params = load_default_params()
     umap = load_default_map()
     area = (300.0, 200.0, 540.0, 440.0) if quick else None
+    cpu0 = _cpu_s()
     rep = build_table(umap, params, OUT, area=area, workers=2, progress=False)
+    cpu = _cpu_s() - cpu0
     t = rep.timings_s
     load_s = statistics.median(
         timeit.repeat(lambda: OrbitTable.load(OUT, umap.map_hash).close(), number=1, repeat=5)
@@ -53,6 +63,7 @@ def run(quick: bool) -> dict[str, Any]:
         [f"build time ({where}, workers 2)", round(t["total"], 1), "s"],
         ["  exact orbits on the 4 m grid", round(t["exact_orbits"], 1), "s"],
         ["  GP tiles", round(t["gp"], 1), "s"],
+        ["build CPU time (all processes)", round(cpu, 1), "s"],
         ["tiles / training nodes with an orbit", f"{rep.n_tiles} / {rep.n_train_ok}", ""],
         ["valid cells (1 m grid)", f"{rep.n_valid} / {rep.n_cells}", ""],
         ["table file size", round(OUT.stat().st_size / 2**20, 1), "MiB"],
@@ -67,4 +78,5 @@ def run(quick: bool) -> dict[str, Any]:
         ["looked-up height bias", round(f["looked_up_height_bias_m"], 2), "m"],
         ["coverage / false valid", f"{f['coverage']:.4f} / {f['false_valid']}", ""],
     ]
-    return {"table": rows, "build": rep.as_dict(), "lookup_us": us, "fidelity": f}
+    return {"table": rows, "build": rep.as_dict(), "build_cpu_s": cpu, "lookup_us": us,
+            "fidelity": f}
