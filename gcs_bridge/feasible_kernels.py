@@ -301,8 +301,25 @@ def _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, c
             if abs((xmid - cx) * dy - (ymid - cy) * dx) / ll > half:
                 continue
             k = iy * nx + ix
-            for j in range(cstart[k], cstart[k + 1]):
+            j0, j1 = cstart[k], cstart[k + 1]
+            if j0 == j1:
+                continue
+            # the segment's lowest point over this cell: walls no taller cannot block it
+            # (walls are stored tallest first, so the cell's first wall is its tallest)
+            xlo, ylo = xmid - 0.5 * cs, ymid - 0.5 * cs
+            if pz >= cz:
+                nxd = max(xlo - cx, 0.0, cx - xlo - cs)
+                nyd = max(ylo - cy, 0.0, cy - ylo - cs)
+                tz = min(math.sqrt(nxd * nxd + nyd * nyd) / ll, 1.0)
+            else:
+                fxd = max(abs(cx - xlo), abs(cx - xlo - cs))
+                fyd = max(abs(cy - ylo), abs(cy - ylo - cs))
+                tz = min(math.sqrt(fxd * fxd + fyd * fyd) / ll, 1.0)
+            zlow = cz + tz * (pz - cz)
+            for j in range(j0, j1):
                 e = j  # cell-ordered wall arrays
+                if eh[e] <= zlow:
+                    break
                 ex, ey = x1[e] - x0[e], y1[e] - y0[e]
                 den = dx * ey - dy * ex
                 if abs(den) < 1e-15:
