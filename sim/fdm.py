@@ -260,6 +260,10 @@ class Fdm:
         s("position/terrain-elevation-asl-ft", ground_amsl_m / FT)
         self.set_wind(self._wind)  # run_ic clears the wind
 
+    def set_seed(self, seed: int) -> None:
+        """Seed JSBSim's random generator (turbulence), for repeatable runs."""
+        self._set("simulation/randomseed", int(seed))
+
     # --- wind --------------------------------------------------------------------------------
     def set_wind(self, wind: Wind) -> None:
         self._wind = wind
@@ -340,10 +344,10 @@ class Fdm:
         key = (self.aircraft, round(airspeed_m_s, 3))
         tr = _TRIM_CACHE.get(key)
         if tr is None:
-            wind = self._wind
-            self.set_wind(Wind())
-            tr = self.trim(airspeed_m_s, alt_amsl_m=alt_amsl_m)
-            self.set_wind(wind)
+            # trimmed in a scratch instance, so that this one's history (and so the run) is
+            # the same whether or not the trim was cached
+            with Fdm(self.aircraft, self.dt_s) as scratch:
+                tr = scratch.trim(airspeed_m_s, alt_amsl_m=alt_amsl_m)
             _TRIM_CACHE[key] = tr
         self.reset(lat_deg, lon_deg, alt_amsl_m, heading_deg, airspeed_m_s,
                    ground_amsl_m=ground_amsl_m, alpha_rad=tr.alpha_rad, elevator=tr.elevator,

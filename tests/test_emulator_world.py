@@ -122,3 +122,18 @@ def test_scenario_gust_hits_at_its_sim_time() -> None:
         assert max(abs(d) for t, d in drift if 1.0 < t < 2.9) < 1.0
         during = [d for t, d in drift if 4.2 < t < 5.8]
         assert max(during) < -4.0 and min(during) > -8.5  # ~6 m/s (alpha, beta aside)
+
+
+def test_runs_are_repeatable_per_seed() -> None:
+    from sim.fdm import Wind
+
+    def run(seed: int) -> tuple[float, float, float]:
+        cfg = _cfg(tcp_port=-1, udp_port=-1, wind=Wind(6.0, 200.0, "moderate"), seed=seed)
+        with World([cfg], speedup=None) as w:
+            w.run_for(6.0, paced=False)
+            s = w.states()[0]
+            return s.lat_deg, s.lon_deg, s.roll_rad
+
+    a, b, c = run(7), run(7), run(8)
+    assert a == b  # bit-identical: simulator time, not wall time, drives everything
+    assert a != c  # the seed drives the turbulence

@@ -1,0 +1,1 @@
+"""Autopilot emulator: inner loops, shared vehicle logic, ArduPlane and PX4 personalities."""

@@ -61,7 +61,7 @@ class VehicleConfig:
     wind: Wind = field(default_factory=Wind)
     gusts: tuple[Gust, ...] = ()
     params: dict[str, float] = field(default_factory=dict)
-    seed: int = 0
+    seed: int = 0  # JSBSim random seed (turbulence)
     boot_mode_reset_s: float = 0.0  # ArduPlane quirk: a mode set before this is replaced
 
     def __post_init__(self) -> None:
@@ -154,6 +154,7 @@ class Vehicle:
                 raise VehicleConfigError(f"unknown {personality.name} parameter {k!r}")
             self.params[k] = float(val)
         self.fdm = Fdm()
+        self.fdm.set_seed(cfg.seed)
         self.fdm.set_wind(cfg.wind)
         self.loops = InnerLoops(self._limits())
         self.t_s = 0.0
@@ -183,6 +184,7 @@ class Vehicle:
             self.mode = personality.air_start_mode(self)
             st = self.state()
             self.loiter = self.loiter_here(st)
+            self.fdm.set_seed(cfg.seed)  # the trim may have drawn random numbers
 
     # --- params ----------------------------------------------------------------------------
     def _limits(self) -> Limits:
@@ -297,6 +299,7 @@ class Vehicle:
         self.fdm.reset(h[0], h[1], h[2] + 2.0, math.degrees(self.launch_heading_rad), 15.0,
                        ground_amsl_m=h[2], throttle=1.0, alpha_rad=0.05)
         self.fdm.set_wind(self.cfg.wind)
+        self.fdm.set_seed(self.cfg.seed)
         self.loops.reset()
         self.flying = True
         self.launched_s = self.t_s
