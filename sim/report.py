@@ -261,12 +261,13 @@ def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:
 
 
 def _plots(result: SimResult, umap: Any, run: MissionRun, folder: Path) -> dict[str, str]:
-    sp = importlib.import_module("sim.plots")
+    sp = importlib.import_module("sim.plots")  # the NMPC area's Fig. 8-style figures
     folder.mkdir(parents=True, exist_ok=True)
-    made = sp.fig8(result, umap, run.params, folder,
-                   title=f"SITL {run.config.case} {run.config.guidance.upper()} "
-                         f"({run.config.personality})")
-    return {f"plot {Path(p).stem}": str(Path(p).relative_to(run.config.out_dir)) for p in made}
+    sp.fig8(result, umap, run.params, folder,
+            title=f"SITL {Path(run.config.case).stem} {run.config.guidance.upper()} "
+                  f"({run.config.personality})")
+    return {f"plot {p.stem}": str(p.relative_to(run.config.out_dir))
+            for p in sorted(folder.glob("*.png"))}
 
 
 def table2_side_by_side(rows: dict[tuple[str, str], dict[str, Any]],
