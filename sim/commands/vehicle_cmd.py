@@ -80,6 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="SPEED[,FROM_DEG[,none|light|moderate|severe]], e.g. 5,270,light")
     p.add_argument("--gust", type=_gust, action="append", default=[],
                    help="AT_S,SPEED[,FROM_DEG]: a (1-cos) gust at that sim time (repeatable)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the turbulence (vehicle k uses SEED + k)")
     p.add_argument("--home", type=_home, default=DEFAULT_HOME, help="LAT,LON[,GROUND_ALT_M]")
     p.add_argument("--boot-delay", type=float, default=20.0,
                    help="arming refused this many sim seconds after boot (default 20, as "
@@ -121,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
             udp_port=args.udp_port, tcp_port=args.tcp_port, home=args.home,
             boot_delay_s=args.boot_delay, boot_mode_reset_s=args.boot_mode_reset,
             start=args.start, start_alt_m=args.start_alt,
-            start_offset_ne_m=(0.0, 150.0 * k), wind=args.wind, gusts=tuple(args.gust), params=dict(args.param))
+            start_offset_ne_m=(0.0, 150.0 * k), wind=args.wind, gusts=tuple(args.gust), seed=args.seed + k, params=dict(args.param))
             for k in range(args.count)]
         zopts = options_from_args(args) if (args.connect or args.listen or args.zenoh_config) \
             else None
