@@ -117,6 +117,7 @@ class ArduPlaneAdapter:
             Envelope.check(airspeed=cmd.airspeed_m_s, turn_rate=cmd.turn_rate_rad_s,
                            climb=cmd.climb_rate_m_s, state_z=state.z_m,
                            state_v=state.airspeed_m_s, state_chi=state.chi_rad)
+            Envelope.check_position(state_z=state.z_m)
         except CommandRefused:
             self.refused += 1
             self._override = None
@@ -195,6 +196,8 @@ class ArduPlaneAdapter:
         vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
         if not all(math.isfinite(v) for v in vals):
             raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
+        Envelope.check_position(x=orbit.centre_x_m, y=orbit.centre_y_m, z=orbit.height_m,
+                                r=orbit.radius_m)
         lat, lon, alt_mm = self.origin.enu_to_mavlink(
             (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
         radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)

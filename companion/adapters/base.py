@@ -65,6 +65,9 @@ class Adapter(Protocol):
     def release(self) -> None: ...
 
 
+MAX_POSITION_M = 1e6  # a position or altitude this far from the origin is never sent
+
+
 class CommandRefused(ValueError):
     """A command had a non-finite field; nothing was sent."""
 
@@ -82,6 +85,14 @@ class Envelope:
         bad = [k for k, v in vals.items() if not math.isfinite(v)]
         if bad:
             raise CommandRefused(f"non-finite {', '.join(bad)}: nothing sent")
+
+    @staticmethod
+    def check_position(**vals: float) -> None:
+        """Positions/altitudes sent must be finite and within MAX_POSITION_M of the origin."""
+        Envelope.check(**vals)
+        far = [k for k, v in vals.items() if abs(v) > MAX_POSITION_M]
+        if far:
+            raise CommandRefused(f"{', '.join(far)} beyond {MAX_POSITION_M:.0f} m: nothing sent")
 
     def airspeed(self, v: float, clamped: list[str]) -> float:
         self.check(airspeed=v)
@@ -166,6 +177,8 @@ class TurnRateLoop:
         self._last_s = None
 
     def effective(self, w_cmd: float, w_meas: float, now_s: float) -> float:
+        if not math.isfinite(w_meas) or not math.isfinite(now_s):
+            return w_cmd + self.ki * self._integ  # a bad measurement never poisons the integral
         if self._last_s is not None and 0.0 < now_s - self._last_s <= 2.0:
             dt = now_s - self._last_s
             self._integ += (w_cmd - w_meas) * dt

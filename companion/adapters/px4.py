@@ -148,6 +148,10 @@ class Px4Adapter:
         if now_s - self._t_cmd > 2.0:  # no fresh command for 2 s: stop (PX4 fails safe)
             self._cmd = None
             return []
+        if not all(math.isfinite(v) for v in (state.x_m, state.y_m, state.z_m, state.chi_rad,
+                                              state.airspeed_m_s, now_s)):
+            self.refused += 1  # a non-finite state: nothing sent, no loop state poisoned
+            return []
         dt = max(0.0, now_s - self._last_stream_s) if math.isfinite(self._last_stream_s) else 0.0
         self._last_stream_s = now_s
         if self.method == "position" and self._plan:
@@ -178,6 +182,7 @@ class Px4Adapter:
         pitch = self.envelope.pitch(pitch, v, clamped)
         thrust = min(max(thrust, 0.0), 1.0)
         yaw = math.radians(course_to_heading_deg(s.chi_rad))
+        Envelope.check(roll=roll, pitch=pitch, yaw=yaw, thrust=thrust)  # last look before the wire
         self.port.set_attitude_target(TYPE_MASK_ATTITUDE_THRUST,
                                       euler_to_quaternion(roll, pitch, yaw), thrust)
         return Sent("attitude_thrust", {"roll_rad": roll, "pitch_rad": pitch, "thrust": thrust,
@@ -212,7 +217,8 @@ class Px4Adapter:
     def _send_position(self, pos_enu: tuple[float, float, float],
                        vel_enu: tuple[float, float, float], mask: int,
                        clamped: list[str]) -> Sent:
-        Envelope.check(x=pos_enu[0], y=pos_enu[1], z=pos_enu[2])
+        Envelope.check_position(x=pos_enu[0], y=pos_enu[1], z=pos_enu[2])
+        Envelope.check(vx=vel_enu[0], vy=vel_enu[1], vz=vel_enu[2])
         lat, lon, alt_mm = self.origin.enu_to_mavlink(pos_enu)
         vn = enu_to_ned(vel_enu)
         vel_ned = (float(vn[0]), float(vn[1]), float(vn[2]))
@@ -227,6 +233,8 @@ class Px4Adapter:
         vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
         if not all(math.isfinite(v) for v in vals):
             raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
+        Envelope.check_position(x=orbit.centre_x_m, y=orbit.centre_y_m, z=orbit.height_m,
+                                r=orbit.radius_m)
         lat, lon, alt_mm = self.origin.enu_to_mavlink(
             (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
         self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL, -1.0,
