@@ -22,6 +22,7 @@ import importlib
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -181,6 +182,13 @@ def markdown(doc: dict[str, Any]) -> str:
         rp = doc["relay_point"]
         lines.append(f"- relay UAV loiter point ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
                      f"{rp['height_m']:.0f} m, radius {rp['radius_m']:.0f} m")
+    tve = doc["metrics"].get("table_vs_exact") or {}
+    if tve.get("height_m_mean") is not None:
+        lines.append(f"- the orbit table the companions flew differs from the exact orbits by "
+                     f"{tve['centre_m_mean']:.1f} m (centre) and {tve['height_m_mean']:.1f} m "
+                     f"(height) on average; against the table's orbits the errors are "
+                     f"{tve['orbit_distance_vs_table_m']:.2f} m (orbit distance) and "
+                     f"{tve['height_vs_table_m']:.2f} m (height)")
     for note in doc.get("notes", []):
         lines.append(f"- note: {note}")
     lines += ["", "## Files", ""]
@@ -205,9 +213,18 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         dh = np.abs(lk.height_m - result.orbit_height_m)
     metrics = table2(result, run, umap)
     ok = np.isfinite(d) & np.isfinite(dh)
+    # diagnosis: how far the flown orbits (the table's) are from the exact ones, and the
+    # errors against the orbits the companions were actually told to fly
+    flown = replace(result, orbit_centre_xy_m=lk.centre_xy_m, orbit_height_m=lk.height_m,
+                    orbit_valid=np.asarray(lk.valid, dtype=bool))
+    e = importlib.import_module("sim.metrics").errors(flown, run.params)
+    okf = np.asarray(flown.orbit_valid, dtype=bool) & np.isfinite(flown.orbit_height_m)
     metrics["table_vs_exact"] = {
         "centre_m_mean": float(d[ok].mean()) if ok.any() else None,
-        "height_m_mean": float(dh[ok].mean()) if ok.any() else None}
+        "height_m_mean": float(dh[ok].mean()) if ok.any() else None,
+        "orbit_distance_vs_table_m": float(e["orbit_distance_m"][:, okf].mean())
+        if okf.any() else None,
+        "height_vs_table_m": float(e["height_m"][:, okf].mean()) if okf.any() else None}
     np.savez_compressed(out / "samples.npz", t_s=result.t_s, convoy_xy_m=result.convoy_xy_m,
                         states=result.states, commands=result.commands,
                         orbit_centre_xy_m=result.orbit_centre_xy_m,
