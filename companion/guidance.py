@@ -196,8 +196,10 @@ def check_input(inp: GuidanceInput, horizon: int) -> tuple[FloatArray, FloatArra
             f"orbits must have N+1 = {n1} stages: centre_xy_m {c.shape}, height_m {h.shape}, "
             f"valid {v.shape}"
         )
-    v = v & np.all(np.isfinite(c), axis=1) & np.isfinite(h) & (h > 0)
-    if not np.any(v):
+    v = v & np.isfinite(c).all(axis=1) & np.isfinite(h) & (h > 0)
+    if v.all():  # the usual case: nothing to fill
+        return c, h, 0
+    if not v.any():
         return np.full((n1, 2), np.nan), np.full(n1, np.nan), n1
     good = np.flatnonzero(v)
     near = good[np.abs(np.arange(n1)[:, None] - good[None, :]).argmin(axis=1)]

@@ -400,7 +400,9 @@ class Nmpc:
         pv[lay.nfz] = z.reshape(-1)
         return pv
 
-    def step(self, inp: GuidanceInput) -> GuidanceOutput:
+    def step(self, inp: GuidanceInput, guess: FloatArray | None = None) -> GuidanceOutput:
+        """One tick. ``guess`` (N, 3) replaces the warm start (Eq. 39) for this solve only
+        (benchmarks, cross-checks)."""
         t0 = self._timer()
         c = self.counters
         c.ticks += 1
@@ -416,7 +418,13 @@ class Nmpc:
             return self._fallback(inp, x0, t0, "no valid orbit at any stage")
         nw, ng, npar = self._nw, self._ng, self._lay.size
         z = self._zbuf
-        z[: NU * self._n] = self._warm_start(inp).reshape(-1)
+        if guess is not None:
+            g_arr = np.asarray(guess, dtype=float)
+            if g_arr.shape != (self._n, NU) or not np.all(np.isfinite(g_arr)):
+                raise GuidanceError(f"guess must be finite ({self._n}, {NU}), got {g_arr.shape}")
+            z[: NU * self._n] = np.clip(g_arr, self._u_lo, self._u_hi).reshape(-1)
+        else:
+            z[: NU * self._n] = self._warm_start(inp).reshape(-1)
         z[NU * self._n : nw] = 0.0
         z[nw : nw + npar] = self.pack(inp, x0, cen, hgt)
         if self._lam is not None:

@@ -204,6 +204,17 @@ def test_bad_inputs_are_rejected(params, nmpc, bad) -> None:
         nmpc.step(bad(params, params.nmpc.horizon))
 
 
+def test_bad_guess_is_rejected(params, nmpc) -> None:
+    x = np.array([0, 0, 60, 0, 0, 20, 0, 0.0])
+    with pytest.raises(GuidanceError, match="guess"):
+        nmpc.step(_inp(params, x), guess=np.zeros((2, 3)))
+    with pytest.raises(GuidanceError, match="guess"):
+        nmpc.step(_inp(params, x), guess=np.full((params.nmpc.horizon, 3), np.nan))
+    out = nmpc.step(_inp(params, x), guess=np.tile([25.0, 0.1, 0.0], (params.nmpc.horizon, 1)))
+    nmpc.reset()
+    assert out.status is GuidanceStatus.OK
+
+
 def test_bad_construction_is_rejected(params) -> None:
     with pytest.raises(ValueError, match="solver"):
         Nmpc(params, solver="snopt")
@@ -213,6 +224,14 @@ def test_bad_construction_is_rejected(params) -> None:
         Nmpc(params, horizon=0)
     with pytest.raises(ValueError, match="backend"):
         Nmpc(params, backend="gpu")
+    with pytest.raises(ValueError, match="integrator"):
+        Nmpc(params, integrator="euler2")
+    with pytest.raises(ValueError, match="hessian"):
+        Nmpc(params, hessian="bfgs")
+    with pytest.raises(ValueError, match="max_no_fly"):
+        Nmpc(params, max_no_fly=-1)
+    with pytest.raises(RuntimeError, match="sqpmethod"):
+        Nmpc(params, solver="ipopt", backend="codegen")
     with pytest.raises(GuidanceError):
         NoFlyZone(0.0, 0.0, -3.0)
     with pytest.raises(GuidanceError):
