@@ -70,7 +70,7 @@ def _loop(params: Params, ticks: int, **kw: Any) -> tuple[list[_Recorder], float
     # preemption of a shared box); the recorder keeps the wall time around the call too
     recs = [_Recorder(Nmpc(params, timer=time.thread_time, **kw)) for _ in range(2)]
     t0 = time.perf_counter()
-    run_closed_loop(recs, route, src, params, duration_s=dur, x0=x0)  # type: ignore[arg-type]
+    run_closed_loop(recs, route, src, params, duration_s=dur, x0=x0)
     return recs, time.perf_counter() - t0
 
 
