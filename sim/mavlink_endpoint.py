@@ -373,6 +373,8 @@ class Telemetry:
                     satellites_visible=14)
         elif name == "EXTENDED_SYS_STATE":
             landed = mav.MAV_LANDED_STATE_IN_AIR if v.flying else mav.MAV_LANDED_STATE_ON_GROUND
+            if getattr(v.p, "taking_off", lambda _v: False)(v):
+                landed = mav.MAV_LANDED_STATE_TAKEOFF
             ep.send("EXTENDED_SYS_STATE", vtol_state=mav.MAV_VTOL_STATE_FW, landed_state=landed)
         elif name == "HOME_POSITION":
             if not v.booted():

@@ -72,7 +72,9 @@ def test_arming_refused_during_boot_then_takeoff_to_loiter() -> None:
         link.pump(1.1)
         assert link.last("HEARTBEAT").base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
         assert link.set_mode(TAKEOFF) == A
-        link.pump(25.0)
+        link.pump(5.0)
+        assert link.last("EXTENDED_SYS_STATE").landed_state == mav.MAV_LANDED_STATE_TAKEOFF
+        link.pump(20.0)
         assert link.mode() == TAKEOFF
         assert abs(link.rel_alt_m() - 50.0) < 5.0  # TKOFF_ALT
         assert any("Takeoff complete" in m.text for m in link.log if m.get_type() == "STATUSTEXT")
@@ -98,6 +100,16 @@ def test_mode_changes_and_bad_mode(air: Link) -> None:
     assert acks and acks[0].result == A
     assert air.mode() == GUIDED
     assert air.long(31999) == UNSUP  # unknown command
+    assert air.long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 50) == FAILED  # QuadPlane only
+    hb = air.last("HEARTBEAT")  # GCS_MAVLINK_Plane::base_mode(): GUIDED, never AUTO
+    assert hb.base_mode & mav.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_AUTO_ENABLED
+    assert hb.system_status == mav.MAV_STATE_ACTIVE
+    assert air.set_mode(LOITER) == A
+    assert air.long(mav.MAV_CMD_DO_CHANGE_SPEED, 0, 22) == FAILED  # only GUIDED/AUTO
+    assert air.set_mode(GUIDED) == A
+    assert air.long(mav.MAV_CMD_DO_CHANGE_SPEED, 0, 22) == A
+    assert air.long(mav.MAV_CMD_DO_CHANGE_SPEED, 0, 45) == FAILED
 
 
 def test_change_speed_accepted_refused_and_flown(air: Link) -> None:
@@ -329,6 +341,20 @@ def test_attitude_target_thrust_and_full_quaternion(air: Link) -> None:
     assert abs(math.degrees(att.pitch) - 8.0) < 2.5
 
 
+def test_position_target_local_offset_moves_the_altitude(air: Link) -> None:
+    h0 = air.rel_alt_m()
+    mask = 0b110111111000
+    air.mav.set_position_target_local_ned_send(0, air.sysid, 1, mav.MAV_FRAME_LOCAL_NED, mask,
+                                               0, 0, -30.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    air.pump(8.0)
+    assert abs(air.rel_alt_m() - h0) < 3.0  # LOCAL_NED: ignored
+    air.mav.set_position_target_local_ned_send(0, air.sysid, 1, mav.MAV_FRAME_LOCAL_OFFSET_NED,
+                                               mask, 0, 0, -20.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    air.pump(12.0)
+    assert abs(air.rel_alt_m() - (h0 + 20.0)) < 3.0
+    assert any(m.text.startswith("Change alt to") for m in air.log if m.get_type() == "STATUSTEXT")
+
+
 def test_position_target_takes_only_the_altitude(air: Link) -> None:
     h0 = air.rel_alt_m()
     v = air.w.vehicles[0].vehicle
@@ -340,6 +366,10 @@ def test_position_target_takes_only_the_altitude(air: Link) -> None:
                                                 0, 0, 0, 0, 0, 0, 0, 0)
     air.pump(15.0)
     assert abs(air.rel_alt_m() - (h0 + 25.0)) < 2.5
+    air.mav.set_position_target_global_int_send(0, air.sysid, 1, mav.MAV_FRAME_LOCAL_NED, mask,
+                                                0, 0, 10.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    air.pump(0.5)
+    assert any("Invalid coord frame" in m.text for m in air.log if m.get_type() == "STATUSTEXT")
     g = air.last("GLOBAL_POSITION_INT")
     n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
     assert math.hypot(n, e) < 250.0  # still loitering near its entry point, not flying off

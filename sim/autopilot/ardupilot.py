@@ -88,22 +88,28 @@ class ArduPlane:
         return MODE_NAMES.get(mode, f"MODE{mode}")
 
     def heartbeat(self, v: Vehicle) -> tuple[int, int, int, int, int]:
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if v.armed:
-            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        # as GCS_MAVLINK_Plane::base_mode(): no AUTO flag in any mode; stick mixing (on by
+        # default) adds MANUAL_INPUT everywhere
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if v.mode != MANUAL:
             base |= mav.MAV_MODE_FLAG_STABILIZE_ENABLED
         if v.mode in (GUIDED, AUTO, RTL, LOITER, TAKEOFF, CIRCLE):
-            base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
-        if v.mode == MANUAL:
-            base |= mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
-        if not v.booted():
-            status = mav.MAV_STATE_BOOT if v.t_s < 1.0 else mav.MAV_STATE_CALIBRATING
+            base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+        if v.armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        if v.flying:
+            status = mav.MAV_STATE_ACTIVE
+        elif v.t_s < 1.0:
+            status = mav.MAV_STATE_CALIBRATING  # INITIALISING
+        else:
+            status = mav.MAV_STATE_STANDBY
         return mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, v.mode, status
 
     def ready_to_launch(self, v: Vehicle) -> bool:
         return v.mode in (TAKEOFF, AUTO)
+
+    def taking_off(self, v: Vehicle) -> bool:
+        return v.flying and v.mode in (TAKEOFF, AUTO) and v.loiter is None
 
     def on_mode_change(self, v: Vehicle, old: int, new: int) -> None:
         self.g = GuidedState()  # targets reset on every mode change
@@ -144,6 +150,8 @@ class ArduPlane:
             self.attitude_target(v, msg)
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
             self.position_target(v, msg)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self.position_target_local(v, msg)
 
     def command(self, v: Vehicle, c: Cmd) -> int:
         cmd = c.command
@@ -154,15 +162,21 @@ class ArduPlane:
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             return self.arm_disarm(v, c)
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            # emulator convenience: TAKEOFF mode with TKOFF_ALT = param7 (relative) if given
-            if math.isfinite(c.z) and c.z > 0:
-                v.params["TKOFF_ALT"] = float(c.z)
-            return self.set_mode_checked(v, TAKEOFF)
+            # ArduPlane takes NAV_TAKEOFF only for a QuadPlane: a fixed wing says FAILED
+            # (use TAKEOFF mode and TKOFF_ALT instead)
+            return FAILED
+        if cmd == mav.MAV_CMD_MISSION_START:
+            if (math.isfinite(c.p1) and c.p1 != 0) or (math.isfinite(c.p2) and c.p2 != 0):
+                return DENIED
+            return self.set_mode_checked(v, AUTO)
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self.set_mode_checked(v, RTL)
         if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
             return self.set_mode_checked(v, LOITER)
         if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
+            # ignored (FAILED) in failsafe or pilot modes: only GUIDED and AUTO take it
+            if v.mode not in (GUIDED, AUTO):
+                return FAILED
             if ip(c.p1) not in (0, 1) or not (v.params["AIRSPEED_MIN"] <= c.p2
                                                <= v.params["AIRSPEED_MAX"]):
                 return FAILED
@@ -270,7 +284,8 @@ class ArduPlane:
         radius = v.params["WP_LOITER_RAD"]
         if math.isfinite(c.p3) and c.p3 > 0:
             radius = float(c.p3)
-        v.loiter = LoiterTarget(n, e, alt, radius, ccw=math.isfinite(c.p4) and c.p4 < 0)
+        # ArduPlane: param4 (yaw) NaN or 0 = clockwise, anything else counter-clockwise
+        v.loiter = LoiterTarget(n, e, alt, radius, ccw=math.isfinite(c.p4) and c.p4 != 0)
         return ACCEPTED
 
     def attitude_target(self, v: Vehicle, msg: Any) -> None:
@@ -294,18 +309,33 @@ class ArduPlane:
             self.g.throttle, self.g.throttle_t = clip(msg.thrust, 0.0, 1.0), t
 
     def position_target(self, v: Vehicle, msg: Any) -> None:
-        if v.mode != GUIDED or msg.type_mask & mav.POSITION_TARGET_TYPEMASK_Z_IGNORE:
-            return
-        if not math.isfinite(msg.alt):
+        if v.mode != GUIDED:
             return
         if msg.coordinate_frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                                     mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            alt = v.home_alt_amsl_m + msg.alt
+            base = v.home_alt_amsl_m
         elif msg.coordinate_frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
-            alt = msg.alt
+            base = 0.0
         else:
+            v.statustext(mav.MAV_SEVERITY_WARNING,
+                         "Invalid coord frame in SET_POSTION_TARGET_GLOBAL_INT")
             return
-        self.g.alt_target, self.g.alt_rate, self.g.alt_cmd = float(alt), 0.0, None
+        if msg.type_mask & mav.POSITION_TARGET_TYPEMASK_Z_IGNORE or not math.isfinite(msg.alt):
+            return
+        # lat/lon are ignored: the altitude becomes the target of the guided loiter point
+        assert v.loiter is not None
+        v.loiter.alt_amsl_m = base + float(msg.alt)
+
+    def position_target_local(self, v: Vehicle, msg: Any) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: GUIDED and MAV_FRAME_LOCAL_OFFSET_NED only; the
+        altitude moves by -z, nothing else is used."""
+        if v.mode != GUIDED or msg.coordinate_frame != mav.MAV_FRAME_LOCAL_OFFSET_NED:
+            return
+        if not math.isfinite(msg.z) or v.loiter is None:
+            return
+        v.loiter.alt_amsl_m -= float(msg.z)
+        v.statustext(mav.MAV_SEVERITY_INFO,
+                     f"Change alt to {v.loiter.alt_amsl_m - v.home_alt_amsl_m:.1f}")
 
     # --- flying ------------------------------------------------------------------------------
     def demand(self, v: Vehicle, st: FdmState, dt: float) -> Demand:

@@ -118,6 +118,9 @@ class Px4:
     def ready_to_launch(self, v: Vehicle) -> bool:
         return v.mode == AUTO_TAKEOFF
 
+    def taking_off(self, v: Vehicle) -> bool:
+        return v.flying and v.mode == AUTO_TAKEOFF
+
     def offboard_signal(self, v: Vehicle) -> bool:
         return v.t_s - v.last_setpoint_s <= v.params["COM_OF_LOSS_T"]
 
