@@ -49,7 +49,11 @@ from companion.supervisor import STATUS_STATE, Decision, Observation, State, Sup
 log = logging.getLogger("companion.loop")
 
 SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
-RELEASE_QUIET_S = 2.0  # after the pilot takes the mode: this long without anything sent
+# After the pilot takes the mode, guidance stops at once. PX4's priming stream (ignored outside
+# OFFBOARD) may resume after this long. It is 0: with a quiet period, an operator who gives
+# OFFBOARD back inside it gets a stream PX4 just accepted as live but that has stopped, and
+# PX4 fails safe to RTL 1.1 s later (seen in SITL with a 2 s quiet period).
+RELEASE_QUIET_S = 0.0
 
 
 class VehicleLink(Protocol):
@@ -298,8 +302,7 @@ class Companion:
                 d.state == State.WAITING
                 or (d.state == State.RELEASED and t0 - self._released_s >= RELEASE_QUIET_S)):
             # PX4 only (ArduPlane sends nothing): the setpoint stream OFFBOARD needs, which
-            # PX4 ignores outside OFFBOARD; after a release only once the pilot has had
-            # RELEASE_QUIET_S of silence
+            # PX4 ignores outside OFFBOARD (a position setpoint where the vehicle is)
             sent += adapter.prime(state, t0)
         self.last_output = out
         self.last_sent = sent

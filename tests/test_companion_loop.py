@@ -395,7 +395,7 @@ def test_far_from_the_orbit_lvfg_flies_the_approach(rig, params):
     assert not comp.approaching
 
 
-def test_px4_release_sends_nothing_then_primes_again_for_a_handback(params):
+def test_px4_release_stops_guidance_at_once_but_keeps_the_priming_stream(params):
     clock = ManualClock(10.0)
     link = FakeLink(clock, autopilot="px4")
     link.vs = VehicleState(stamp_s=10.0, x_m=-60.0, y_m=30.0, z_m=70.0, chi_rad=0.0,
@@ -407,14 +407,16 @@ def test_px4_release_sends_nothing_then_primes_again_for_a_handback(params):
                      clock=clock, bus=bus)
     feed(bus, clock)
     assert tick(comp, clock).state == State.ENGAGED
-    link.vs = replace(link.vs, mode="AUTO.LOITER")
+    link.vs = replace(link.vs, mode="AUTO.LOITER", x_m=-20.0)
     link.calls.clear()
-    for _ in range(4):  # RELEASE_QUIET_S: silence
+    for _ in range(4):
         feed(bus, clock)
         assert tick(comp, clock).state == State.RELEASED
         for _ in range(5):
+            clock.advance(0.1)
             comp.stream()
-    assert link.calls == []
-    feed(bus, clock)
-    tick(comp, clock)
-    assert link.of("position") and not link.of("attitude")  # priming, ignored outside OFFBOARD
+    assert not link.of("attitude")  # no guidance from the release on
+    pos = link.of("position")
+    assert pos and all(p[1] & 8 for p in pos)  # only position-hold setpoints, velocity ignored
+    lat, lon, _ = ORIGIN.enu_to_mavlink((-20.0, 30.0, 70.0))
+    assert abs(pos[0][2] - lat) <= 2 and abs(pos[0][3] - lon) <= 2  # where it is, not the plan
