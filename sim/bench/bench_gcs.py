@@ -2,8 +2,9 @@
 intermediate relay on the paper's three cases: how often the whole chain GCS - relay - UAV -
 convoy is connected (ideal flight on the desired orbits; exact LOS and range).
 
-The GCS for the cases stands at ``GCS_XYZ`` (the south-west corner of the default map, 10 m
-mast, as in sim.mission), one base for all three drives; the figure depends on that choice.
+The figure depends on where the GCS stands, so it is given for two bases, each used for all
+three drives: ``GCS_SIM`` (the south-west corner of the default map, 10 m mast, as in
+sim.mission) and ``GCS_SOUTH`` (a street on the south edge of the map, nearer Cases 2 and 3).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import threading
 import time
 from typing import Any
 
-GCS_XYZ = (20.0, 30.0, 10.0)  # the same as sim.mission.MissionConfig.gcs_xyz
+GCS_SIM = (20.0, 30.0, 10.0)  # the same as sim.mission.MissionConfig.gcs_xyz
+GCS_SOUTH = (530.0, 60.0, 10.0)
 
 
 def _track_latency(n: int) -> dict[str, float]:
@@ -73,20 +75,22 @@ def _relay_cases(step_s: float) -> tuple[list[list[Any]], dict[str, Any]]:
             rows.append([f"{case}: route", "missing", ""])
             continue
         route = routes.builtin_route(case)
-        t0 = time.perf_counter()
         orbits = follower_orbits(umap, route, params, step_s)
-        rp = find_relay_point(umap, GCS_XYZ, orbits, params, route_name=case)
-        t_search = time.perf_counter() - t0
-        st = chain_connectivity(umap, GCS_XYZ, orbits, params, rp)
-        out[case] = {"relay_point": rp.as_dict(), "chain": st.as_dict(), "search_s": t_search}
-        rows += [
-            [f"{case}: relay point (x, y, h)", f"({rp.x_m:.0f}, {rp.y_m:.0f}, {rp.height_m:.0f})", "m"],
-            [f"{case}: chain connected, with relay", round(100 * st.connected_with_relay, 1), "% of samples"],
-            [f"{case}: chain connected, paper's midpoint relay", round(100 * st.connected_midpoint_relay, 1), "% of samples"],
-            [f"{case}: chain connected, no relay", round(100 * st.connected_direct, 1), "% of samples"],
-            [f"{case}: a follower sees the convoy", round(100 * st.followers_see_convoy, 1), "% of samples"],
-            [f"{case}: orbits + relay search time", round(t_search, 2), "s"],
-        ]
+        for tag, gcs in (("GCS sim", GCS_SIM), ("GCS south", GCS_SOUTH)):
+            t0 = time.perf_counter()
+            rp = find_relay_point(umap, gcs, orbits, params, route_name=case)
+            t_search = time.perf_counter() - t0
+            st = chain_connectivity(umap, gcs, orbits, params, rp)
+            out[f"{case}/{tag}"] = {"gcs_xyz": list(gcs), "relay_point": rp.as_dict(),
+                                    "chain": st.as_dict(), "search_s": t_search}
+            p = f"{case}, {tag} {gcs[:2]}"
+            rows += [
+                [f"{p}: relay point (x, y, h)", f"({rp.x_m:.0f}, {rp.y_m:.0f}, {rp.height_m:.0f})", "m"],
+                [f"{p}: chain connected with the relay", round(100 * st.connected_with_relay, 1), "%"],
+                [f"{p}: ... with the paper's midpoint relay", round(100 * st.connected_midpoint_relay, 1), "%"],
+                [f"{p}: ... with no relay", round(100 * st.connected_direct, 1), "%"],
+                [f"{p}: relay search time", round(t_search, 2), "s"],
+            ]
     return rows, out
 
 
@@ -100,4 +104,4 @@ def run(quick: bool) -> dict[str, Any]:
         ["track payload size", int(lat["bytes"]), "bytes"],
         *rows,
     ]
-    return {"table": table, "track": lat, "cases": cases, "gcs_xyz": list(GCS_XYZ)}
+    return {"table": table, "track": lat, "cases": cases}
