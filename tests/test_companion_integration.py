@@ -47,6 +47,28 @@ def _free_instance() -> int:
     pytest.skip("no free pair of MAVLink instance ports on 127.0.0.1")
 
 
+def _enable_offboard(tcp_port: int, sysid: int, wall_s: float = 60.0) -> None:
+    end = time.monotonic() + wall_s
+    while True:  # the world process may still be starting
+        try:
+            g = mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp_port}", source_system=255,
+                                           source_component=190, retries=0)
+            break
+        except OSError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.5)
+    try:
+        while time.monotonic() < end:
+            g.mav.command_long_send(sysid, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1.0, 6.0, 0, 0, 0, 0, 0)
+            hb = g.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+            if hb is not None and hb.get_srcSystem() == sysid and (hb.custom_mode >> 16) & 0xFF == 6:
+                return
+        pytest.fail(f"PX4 {sysid} never entered OFFBOARD (is its companion priming?)")
+    finally:
+        g.close()
+
+
 def _cli(module: str) -> list[str]:
     return [sys.executable, "-m", module]
 
@@ -95,15 +117,8 @@ def test_two_companions_two_vehicles_convoy_publisher(personality, tmp_path: Pat
                  "--max-ticks", str(TICKS), "--wait-autopilot", "60", "--guidance", GUIDANCE, *EXTRA],
                 stdout=subprocess.DEVNULL, stderr=errs[2 + k].open("w")))
         if personality == "px4":  # the operator enables OFFBOARD on both, from a GCS
-            time.sleep(3.0)
-            for k in (0, 1):
-                g = mavutil.mavlink_connection(f"tcp:127.0.0.1:{5760 + 10 * (inst + k)}",
-                                               source_system=255, source_component=190)
-                for _ in range(3):
-                    g.mav.command_long_send(inst + k + 1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1.0,
-                                            6.0, 0, 0, 0, 0, 0)
-                    time.sleep(0.2)
-                g.close()
+            for k in (0, 1):  # (retried until PX4 reports it: the companion must be priming)
+                _enable_offboard(5760 + 10 * (inst + k), inst + k + 1)
         for p in procs[2:]:
             p.wait(timeout=TICKS / 2 / SPEEDUP * 3 + 60)
         assert [p.returncode for p in procs[2:]] == [0, 0], [e.read_text()[-2000:] for e in errs]
