@@ -38,6 +38,7 @@ class TileTask:
     seed: int
     restarts: int = 0
     hyper_subset: int = 300
+    std_step_m: float = 2.0  # predictive std on this lattice, bilinear in between (0: exact)
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +145,30 @@ def loo_residuals(gp: Any) -> FloatArray:
     return np.asarray(r * gp._y_train_std, dtype=np.float64)
 
 
+def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
+    """GP predictive std at ``pts``: exact at the nodes of a ``step_m`` lattice anchored at
+    the points' lower-left corner and bilinear between them (the std is smooth on the scale
+    of the kernel's length; this saves ~3/4 of the O(n^2 m) triangular solves). ``step_m``
+    0: exact at every point."""
+    if step_m <= 0:
+        return np.asarray(gp.predict(pts, return_std=True)[1], dtype=np.float64)
+    o = pts.min(axis=0)
+    g = (pts - o) / step_m
+    i0 = np.floor(g + 1e-9).astype(np.int64)
+    f = np.clip(g - i0, 0.0, 1.0)
+    corners = np.concatenate([i0 + d for d in ((0, 0), (1, 0), (0, 1), (1, 1))])
+    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    need = np.zeros(len(uniq), dtype=bool)
+    inv = inv.reshape(4, len(pts))
+    # a corner is needed only where its bilinear weight is non-zero
+    wts = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]),
+                    (1 - f[:, 0]) * f[:, 1], f[:, 0] * f[:, 1]])
+    need[inv[wts > 0]] = True
+    vals = np.zeros(len(uniq))
+    vals[need] = gp.predict(o + step_m * uniq[need].astype(np.float64), return_std=True)[1]
+    return np.asarray(np.sum(wts * vals[inv], axis=0), dtype=np.float64)
+
+
 def fit_tile(task: TileTask) -> TileResult:
     """Fit the height GP and the centre-offset GP of one tile and predict at its points."""
     # Load sklearn (and scipy's own OpenBLAS) BEFORE limiting threads: threadpoolctl only
@@ -166,7 +191,8 @@ def fit_tile(task: TileTask) -> TileResult:
     with threadpool_limits(1):
         gp_h = fit_gp(x, task.train_height_m, task, task.seed)
         gp_c = fit_gp(x, task.train_offset_m, task, task.seed + 1)
-        h, s = gp_h.predict(xp, return_std=True)
+        h = gp_h.predict(xp)
+        s = predict_std(gp_h, xp, task.std_step_m)
         off = gp_c.predict(xp)
         rh = loo_residuals(gp_h)
         rc = np.linalg.norm(loo_residuals(gp_c).reshape(n, 2), axis=1)

@@ -170,7 +170,9 @@ def test_lookup_agrees_with_the_gp_at_grid_points(built):
         mean, std = gp.predict(q - c, return_std=True)
     assert len(q) > 1000
     assert np.allclose(rec[:, 2], mean, atol=1e-3)
-    assert np.allclose(rec[:, 3], std, atol=1e-4, rtol=1e-3)
+    # the std is exact on a 2 m lattice and bilinear between its nodes
+    assert np.allclose(rec[:, 3], std, atol=1e-3, rtol=0.05)
+    assert np.median(np.abs(rec[:, 3] - std) / std) < 0.01
 
 
 def test_pool_and_dask_give_the_same_table(tmp_path, small_params, built):
@@ -249,3 +251,20 @@ def test_sparse_tile_cells_stay_invalid(tmp_path, small_params):
     with OrbitTable.load(rep.path) as t:
         assert not t.lookup(np.array([[5.0, 5.0], [30.0, 30.0]])).valid.any()
         assert t.lookup(np.array([[120.0, 30.0]])).valid.all()
+
+
+def test_std_lattice_matches_exact_std():
+    from gcs_bridge.tables_gp import make_gp, predict_std
+
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-40, 40, (150, 2))
+    y = np.sin(x[:, 0] / 9.0) + 0.1 * rng.standard_normal(150)
+    gp = make_gp(4.0, 80.0, 0, 0).fit(x, y)
+    gx, gy = np.meshgrid(np.arange(-40.0, 41.0), np.arange(-40.0, 41.0))
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    exact = gp.predict(pts, return_std=True)[1]
+    lat = predict_std(gp, pts, 2.0)
+    on = ((pts[:, 0] + 40) % 2 == 0) & ((pts[:, 1] + 40) % 2 == 0)
+    assert np.allclose(lat[on], exact[on], rtol=1e-9)
+    assert np.max(np.abs(lat - exact) / exact) < 0.1
+    assert np.array_equal(predict_std(gp, pts, 0.0), exact)
