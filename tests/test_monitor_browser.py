@@ -110,7 +110,7 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         # the companion says "in area"; the monitor's own exact LOS check is shown where it disagrees
         los = st.snapshot()["uavs"][0]["in_area_los"]
         assert los in (True, False)
-        assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "yes LOS: no")
+        assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "yes LOS: out")
         assert "solver_fail=1" in page.inner_text("#uavs")
         chain = st.snapshot()["chain"]["state"]
         assert chain in ("connected", "broken")

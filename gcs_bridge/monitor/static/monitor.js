@@ -18,11 +18,12 @@
     return String(s == null ? "" : s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
   }
   // the monitor's own LOS check, shown only where it disagrees with the companion
-  function disagree(said, los) {
+  function disagree(said, los, yes, no) {
     if (los == null || said === los) return "";
-    if (said == null) return ' <span class="small" title="the monitor\'s exact LOS check">(LOS: ' + (los ? "yes" : "no") + ")</span>";
-    return ' <span class="tag offline" title="the monitor\'s exact LOS check says ' + (los ? "yes" : "no") +
-      '">LOS: ' + (los ? "yes" : "no") + "</span>";
+    const txt = "LOS: " + (los ? yes : no);
+    const tip = ' title="the monitor\'s own exact LOS check"';
+    if (said == null) return ' <span class="small"' + tip + ">(" + txt + ")</span>";
+    return ' <span class="tag offline"' + tip + ">" + txt + "</span>";
   }
   function fmtAge(a) { return a == null ? "never" : a < 10 ? a.toFixed(1) + " s" : Math.round(a) + " s"; }
   function yn(v, good) {
@@ -222,8 +223,8 @@
         (u.alive === false ? '<span class="tag offline">OFFLINE</span>' : "");
       tr.innerHTML = '<td><span class="sw" style="background:' + colour(u.id) + '"></span>' + esc(u.id) + tags + "</td>" +
         '<td class="state"><span class="badge ' + esc(u.state || "unknown") + '">' + esc(u.state || "no status") + "</span></td>" +
-        '<td class="in_area">' + yn(u.in_area, true) + disagree(u.in_area, u.in_area_los) + "</td>" +
-        '<td class="leaves">' + yn(u.leaves_area_in_horizon, false) + disagree(u.leaves_area_in_horizon, u.leaves_los) + "</td>" +
+        '<td class="in_area">' + yn(u.in_area, true) + disagree(u.in_area, u.in_area_los, "in", "out") + "</td>" +
+        '<td class="leaves">' + yn(u.leaves_area_in_horizon, false) + disagree(u.leaves_area_in_horizon, u.leaves_los, "leaves", "stays") + "</td>" +
         '<td class="solve">' + (u.solve_ms == null ? "-" : u.solve_ms.toFixed(0) + " ms") + "</td>" +
         '<td class="age">' + fmtAge(u.status_age_s) + "</td>";
       tb.appendChild(tr);
