@@ -14,7 +14,9 @@ point against every extruded footprint, plus the range limit.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,16 +57,15 @@ def index_args(umap: UrbanMap) -> tuple:  # type: ignore[type-arg]
             ix.ny, ix.cell_start, ix.cell_edges)
 
 
-def run_threaded(kernel: Any, args: tuple[Any, ...], workers: int) -> Any:
-    """Call a ``parallel=True`` kernel on ``workers`` numba threads."""
-    import numba
-
-    prev = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(workers), int(getattr(numba.config, "NUMBA_NUM_THREADS", 1)))))
-    try:
-        return kernel(*args)
-    finally:
-        numba.set_num_threads(prev)
+def run_chunked(name: str, n: int, call: Any, workers: int) -> list[Any]:
+    """Run ``call(lo, hi)`` (a ``nogil`` kernel call on rows lo:hi) over ``workers``
+    threads in contiguous chunks; results in chunk order."""
+    if workers <= 1 or n < 2:
+        return [call(0, n)]
+    bounds = np.linspace(0, n, min(int(workers), n) + 1).astype(int)
+    with ThreadPoolExecutor(max_workers=len(bounds) - 1, thread_name_prefix=name) as pool:
+        futs = [pool.submit(call, int(lo), int(hi)) for lo, hi in itertools.pairwise(bounds)]
+        return [f.result() for f in futs]
 
 
 def exact_visible(
@@ -74,8 +75,8 @@ def exact_visible(
     """Exact test: True where |p - c| <= r_com_max_m, p is not under a roof or the ground,
     and the open segment from ``convoy_xyz`` (the antenna) to ``p`` crosses no building.
 
-    A convoy antenna inside a building (below its roof) sees nothing. ``workers`` > 1 uses
-    that many threads for large batches."""
+    A convoy antenna inside a building (below its roof) sees nothing. ``workers`` > 1 splits
+    large batches over that many threads (the kernel releases the GIL)."""
     c = np.asarray(convoy_xyz, dtype=float).reshape(3)
     pts = np.ascontiguousarray(np.asarray(points_xyz, dtype=float).reshape(-1, 3))
     if not np.all(np.isfinite(c)):
@@ -86,12 +87,14 @@ def exact_visible(
     good = np.all(np.isfinite(pts), axis=1)
     roof = np.zeros(len(pts))
     roof[good] = umap.roof_above(pts[good, :2])
-    args = (c[0], c[1], c[2], np.where(good[:, None], pts, 0.0), roof, float(r_com_max_m),
-            *index_args(umap))
-    if workers > 1 and len(pts) > 2000:
-        res = run_threaded(K.visible_batch_par, args, workers)
-    else:
-        res = K.visible_batch(*args)
+    safe = np.where(good[:, None], pts, 0.0)
+    ix = index_args(umap)
+
+    def call(lo: int, hi: int) -> Any:
+        return K.visible_batch(c[0], c[1], c[2], np.ascontiguousarray(safe[lo:hi]),
+                               np.ascontiguousarray(roof[lo:hi]), float(r_com_max_m), *ix)
+
+    res = np.concatenate(run_chunked("exact-los", len(pts), call, workers if len(pts) > 2000 else 1))
     out[good] = res[good]
     return out
 

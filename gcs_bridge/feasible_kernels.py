@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 MODE_RAY = 0
 MODE_SECTOR = 1
@@ -42,12 +42,12 @@ TOO_TALL = 2
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _wrap(a: float) -> float:
     return (a + math.pi) % _TWO_PI - math.pi
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _seg_dist(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
     dx, dy = bx - ax, by - ay
     ll = dx * dx + dy * dy
@@ -59,7 +59,7 @@ def _seg_dist(px: float, py: float, ax: float, ay: float, bx: float, by: float) 
     return math.sqrt(qx * qx + qy * qy)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _cell_range(c: float, r: float, g0: float, cs: float, n: int) -> tuple[int, int]:
     i0 = int(math.floor((c - r - g0) / cs))
     i1 = int(math.floor((c + r - g0) / cs))
@@ -97,7 +97,7 @@ def tallest_in_disc(cx, cy, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart,
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def fast_atan2(y: float, x: float) -> float:
     """atan2 to about 1e-5 rad (a minimax polynomial), several times cheaper than libm's."""
     ax, ay = abs(x), abs(y)
@@ -116,7 +116,7 @@ def fast_atan2(y: float, x: float) -> float:
     return r
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _wall_dists(buf, cx, cy, n, mode, ax, ay, bx, by, cosv, sinv, ux, uy):
     """Distances at which the sections see a front-facing wall a -> b (convoy on its right).
 
@@ -345,20 +345,11 @@ def _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0,
     out[i] = not _blocked(cx, cy, cz, px, py, pz, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def visible_batch(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
     """Exact LOS + range from (cx, cy, cz) to each point; ``roof`` = height of the tallest
     footprint containing each point (0 if none)."""
     out = np.zeros(pts.shape[0], dtype=np.bool_)
     for i in range(pts.shape[0]):
-        _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
-    return out
-
-
-@njit(cache=True, parallel=True)
-def visible_batch_par(cx, cy, cz, pts, roof, r, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges):
-    """:func:`visible_batch` on numba threads."""
-    out = np.zeros(pts.shape[0], dtype=np.bool_)
-    for i in prange(pts.shape[0]):
         _visible_one(i, cx, cy, cz, pts, roof, r, out, x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges)
     return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +26,7 @@ from companion.params import Params
 
 from . import feasible_kernels as K
 from . import orbit_kernels
-from .feasible import MODES, index_args, n_sections, run_threaded, section_tables
+from .feasible import MODES, index_args, n_sections, run_chunked, section_tables
 from .urban import UrbanMap
 
 FloatArray = NDArray[np.float64]
@@ -110,8 +111,8 @@ def desired_orbits(
     allow_outside: bool = False, progress: Callable[[int, int], None] | None = None,
     chunk: int = 20_000,
 ) -> DesiredOrbits:
-    """Desired orbits for (N, 2) convoy positions (street level, local metres), on
-    ``workers`` threads. Positions outside the map's bounds get ``ok=False`` unless
+    """Desired orbits for (N, 2) convoy positions (street level, local metres), split over
+    ``workers`` threads (the kernel releases the GIL). Positions outside the map's bounds get ``ok=False`` unless
     ``allow_outside`` (the map knows no buildings there). ``progress(done, total)`` is
     called after every ``chunk`` positions (the work is chunked only when it is given)."""
     pts = np.ascontiguousarray(np.asarray(xy, dtype=float).reshape(-1, 2))
@@ -139,11 +140,14 @@ def desired_orbits(
     step = chunk if progress is not None else max(n_pos, 1)
     for lo in range(0, n_pos, step):
         hi = min(lo + step, n_pos)
-        args = (np.ascontiguousarray(safe[lo:hi]), np.ascontiguousarray(skip[lo:hi]), *rest)
-        if workers > 1 and hi - lo > 64:
-            out[lo:hi], kcode[lo:hi] = run_threaded(orbit_kernels.orbits_batch_par, args, workers)
-        else:
-            out[lo:hi], kcode[lo:hi] = orbit_kernels.orbits_batch(*args)
+
+        def call(a: int, b: int, lo: int = lo) -> Any:
+            return orbit_kernels.orbits_batch(np.ascontiguousarray(safe[lo + a:lo + b]),
+                                              np.ascontiguousarray(skip[lo + a:lo + b]), *rest)
+
+        parts = run_chunked("orbits", hi - lo, call, workers if hi - lo > 64 else 1)
+        out[lo:hi] = np.concatenate([p_[0] for p_ in parts])
+        kcode[lo:hi] = np.concatenate([p_[1] for p_ in parts])
         if progress is not None:
             progress(hi, n_pos)
     code = np.where(skip, code, kcode)

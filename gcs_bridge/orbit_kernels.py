@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from .feasible_kernels import (
     _TWO_PI,
@@ -233,7 +233,7 @@ def _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, 
         code[i] = NO_HEIGHT
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, cosv, sinv, ux, uy,
                  x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
     """Desired orbits for (N, 2) positions: out (N, 5) = centre x, y, height, radius, tallest
@@ -243,21 +243,6 @@ def orbits_batch(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_m
     out = np.full((npos, 5), np.nan)
     code = np.zeros(npos, dtype=np.int64)
     for i in range(npos):
-        if not skip[i]:
-            _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, tables, out, code,
-                       x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)
-    return out, code
-
-
-@njit(cache=True, parallel=True)
-def orbits_batch_par(xy, skip, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, cosv, sinv, ux, uy,
-                     x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax):
-    """:func:`orbits_batch` on numba threads."""
-    npos = xy.shape[0]
-    tables = (cosv, sinv, ux, uy)
-    out = np.full((npos, 5), np.nan)
-    code = np.zeros(npos, dtype=np.int64)
-    for i in prange(npos):
         if not skip[i]:
             _orbit_one(i, xy, za, r, n, mode, h_min, h_max, dh, eps2, r_d, centre_mode, tables, out, code,
                        x0, y0, x1, y1, eh, gx0, gy0, cs, nx, ny, cstart, cedges, chmax)

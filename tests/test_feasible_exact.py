@@ -116,3 +116,15 @@ def test_vertical_section_matches_contains(params):
     assert ceil[0] == pytest.approx(302.0)
     pts = np.column_stack([s[i] * np.ones(3), np.zeros(3), [floor[i] - 0.1, floor[i] + 0.1, ceil[i] + 0.1]])
     assert fa.contains(pts).tolist() == [False, True, False]
+
+
+def test_exact_visible_threads_give_the_same_answer():
+    from gcs_bridge.feasible_check import ball_points
+    from gcs_bridge.urban import load_default_map
+
+    m = load_default_map()
+    c = np.array([530.0, 330.0, 2.0])
+    pts = ball_points(c, 300.0, 5000, np.random.default_rng(2))
+    one = exact_visible(m, c, pts, 300.0)
+    assert 0.05 < one.mean() < 0.95
+    assert np.array_equal(one, exact_visible(m, c, pts, 300.0, workers=2))
