@@ -123,3 +123,29 @@ def _wall_wait(pred, wall_s):
             return True
         time.sleep(0.05)
     return bool(pred())
+
+
+class _Exploding:
+    """A guidance law whose solver always fails (raises)."""
+
+    name, horizon, ts_s, counters = "exploding", 6, 0.5, None
+
+    def step(self, inp):
+        raise RuntimeError("solver exploded")
+
+    def reset(self):
+        pass
+
+
+def test_solver_failure_and_missing_pair_fly_lvfg_alone(params, table):
+    with sitl(params, table, expect_pair=True) as s:
+        s.comp.guidance = _Exploding()
+        s.convoy = convoy_near(s)
+        assert s.wait(lambda: s.comp.supervisor.state == State.DEGRADED and {
+            "pair_missing", "solver_fallback"} <= set(s.comp.supervisor.reasons), 10)
+        n = s.comp.counters.commands
+        assert s.wait(lambda: s.comp.counters.commands > n + 5, 5)  # still flying: LVFG
+        assert s.comp.counters.guidance_errors > 5
+        assert s.comp.counters.guidance_status.get("fallback_lvfg", 0) > 5
+        assert s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE).result == mav.MAV_RESULT_ACCEPTED
+        assert s.vehicle.p.g.roll_cd_t > s.t - 1.5  # the override is live in the autopilot
