@@ -134,8 +134,18 @@ def test_px4_params_and_bad_mode(air: Link) -> None:
     air.mav.param_request_read_send(air.sysid, 1, b"COM_OF_LOSS_T", -1)
     got = [m for m in air.pump(0.2) if m.get_type() == "PARAM_VALUE"]
     assert got and got[0].param_value == pytest.approx(1.0)
-    assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 42, 0) == DENIED
+    # Commander: an unknown main mode changes nothing and is ACCEPTED; an unknown AUTO
+    # sub-mode, or one whose requirements fail, is TEMPORARILY_REJECTED
+    assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 42, 0) == A
+    air.pump(1.1)
+    assert air.mode() == AUTO_LOITER
+    assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 4, 77) == TEMP
+    assert any("Unsupported auto mode" in m.text for m in air.log if m.get_type() == "STATUSTEXT")
     assert air.long(mav.MAV_CMD_DO_SET_MODE, 1, 4, 4) == TEMP  # AUTO.MISSION without mission
+    assert air.long(mav.MAV_CMD_MISSION_START, 0, 0) == DENIED
+    assert air.long(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == A
+    air.pump(1.1)
+    assert air.mode() == AUTO_RTL
     assert air.long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == TEMP  # no disarm in flight
 
 

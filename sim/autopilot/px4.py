@@ -140,17 +140,36 @@ class Px4:
             v.loiter = v.loiter_here(st)
 
     def try_mode(self, v: Vehicle, mode: int) -> int:
+        """Commander's DO_SET_MODE: an unknown main mode changes nothing (ACCEPTED), an
+        unknown AUTO sub-mode or a mode whose requirements fail is TEMPORARILY_REJECTED."""
         main, sub = (mode >> 16) & 0xFF, (mode >> 24) & 0xFF
-        if main not in _MAIN_NAMES or (main == AUTO and sub not in _SUB_NAMES):
-            return DENIED
-        if main == AUTO and sub in (SUB_READY, SUB_MISSION, SUB_LAND):
-            v.statustext(mav.MAV_SEVERITY_CRITICAL, "Mode not available (no mission)")
+        if main not in _MAIN_NAMES:
+            return ACCEPTED  # desired state MAX: TRANSITION_NOT_CHANGED
+        if main == AUTO and sub == 0:
+            sub, mode = SUB_MISSION, px4_mode(AUTO, SUB_MISSION)
+        if main == AUTO and sub not in _SUB_NAMES:
+            v.statustext(mav.MAV_SEVERITY_CRITICAL, "Unsupported auto mode")
             return TEMP_REJECTED
+        if main == AUTO and sub in (SUB_READY, SUB_MISSION, SUB_LAND):
+            return TEMP_REJECTED  # no mission / landing emulated: requirements not met
         if main == OFFBOARD and not self.offboard_signal(v):
-            v.statustext(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+            v.statustext(mav.MAV_SEVERITY_CRITICAL,
+                         "Switching to Offboard is currently not available")
             return TEMP_REJECTED
         if mode != v.mode:
             v.set_mode(mode)
+        return ACCEPTED
+
+    def base_mode_only(self, v: Vehicle, base: int) -> int:
+        """DO_SET_MODE without the custom-mode flag: PX4 maps the base-mode flags."""
+        if base & mav.MAV_MODE_FLAG_AUTO_ENABLED:
+            return self.try_mode(v, px4_mode(AUTO, SUB_MISSION))
+        if base & mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED:
+            if base & mav.MAV_MODE_FLAG_GUIDED_ENABLED:
+                return self.try_mode(v, px4_mode(POSCTL))
+            if base & mav.MAV_MODE_FLAG_STABILIZE_ENABLED:
+                return self.try_mode(v, px4_mode(STABILIZED))
+            return self.try_mode(v, px4_mode(MANUAL))
         return ACCEPTED
 
     # --- incoming -------------------------------------------------------------------------------
@@ -171,9 +190,13 @@ class Px4:
     def command(self, v: Vehicle, c: Cmd) -> int:
         cmd = c.command
         if cmd == mav.MAV_CMD_DO_SET_MODE:
-            if not ip(c.p1, 0) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return DENIED
-            return self.try_mode(v, px4_mode(ip(c.p2), ip(c.p3)))
+            base = ip(c.p1, 0) & 0xFF
+            if not base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return self.base_mode_only(v, base)
+            return self.try_mode(v, px4_mode(ip(c.p2, 0) & 0xFF, ip(c.p3, 0) & 0xFF))
+        if cmd == mav.MAV_CMD_MISSION_START:
+            v.statustext(mav.MAV_SEVERITY_CRITICAL, "Mission start denied! No valid mission")
+            return DENIED
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             force = ip(round(c.p2) if math.isfinite(c.p2) else c.p2) == 21196
             if c.p1 == 1.0:
@@ -196,7 +219,24 @@ class Px4:
                 return TEMP_REJECTED
             return self.try_mode(v, AUTO_TAKEOFF)
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            return self.try_mode(v, AUTO_RTL)
+            res = self.try_mode(v, AUTO_RTL)
+            if res == ACCEPTED:
+                v.statustext(mav.MAV_SEVERITY_INFO, "Returning to launch")
+            return res
+        if cmd == mav.MAV_CMD_DO_ORBIT:
+            # fixed wing: an orbit is a loiter (radius param1, negative = counter-clockwise)
+            lat, lon = (c.x * 1e-7, c.y * 1e-7) if c.is_int else (c.x, c.y)
+            if not (math.isfinite(lat) and math.isfinite(lon)) or not (-90 <= lat <= 90):
+                st = v.state()
+                lat, lon = st.lat_deg, st.lon_deg
+            if v.mode != AUTO_LOITER:
+                v.set_mode(AUTO_LOITER)
+            n, e = v.ne_of_latlon(lat, lon)
+            r = abs(c.p1) if math.isfinite(c.p1) and c.p1 != 0 else v.params["NAV_LOITER_RAD"]
+            alt = v.home_alt_amsl_m + c.z if math.isfinite(c.z) and c.z > 0 \
+                else v.state().alt_amsl_m
+            v.loiter = LoiterTarget(n, e, alt, r, ccw=math.isfinite(c.p1) and c.p1 < 0)
+            return ACCEPTED
         if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
             return self.try_mode(v, AUTO_LOITER)
         if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
