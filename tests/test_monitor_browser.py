@@ -107,10 +107,11 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
                    "document.querySelector('#uav-u1 .state') && "
                    "document.querySelector('#uav-u1 .state').innerText === 'engaged'")
         assert page.inner_text("#uav-u1 .solve") == "42 ms"
-        # the companion says "in area"; the monitor's own exact LOS check is shown where it disagrees
+        # the monitor's own exact LOS check comes first; the companion's flag is shown where it disagrees
         los = st.snapshot()["uavs"][0]["in_area_los"]
         assert los in (True, False)
-        assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "yes LOS: out")
+        assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "no companion: yes")
+        assert page.inner_text("#uav-u1 .leaves") == "no (companion)"  # no plan: no LOS verdict
         assert "solver_fail=1" in page.inner_text("#uavs")
         chain = st.snapshot()["chain"]["state"]
         assert chain in ("connected", "broken")

@@ -17,13 +17,18 @@
   function esc(s) {
     return String(s == null ? "" : s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
   }
-  // the monitor's own LOS check, shown only where it disagrees with the companion
-  function disagree(said, los, yes, no) {
-    if (los == null || said === los) return "";
-    const txt = "LOS: " + (los ? yes : no);
-    const tip = ' title="the monitor\'s own exact LOS check"';
-    if (said == null) return ' <span class="small"' + tip + ">(" + txt + ")</span>";
-    return ' <span class="tag offline"' + tip + ">" + txt + "</span>";
+  // in area / leaves: the monitor's own exact LOS check first (ground truth from the map and
+  // the track); the companion's own flag only where there is no check, or where it disagrees
+  function areaCell(los, said, good) {
+    const tip = ' title="exact LOS + range check by the monitor"';
+    if (los != null) {
+      let h = "<span" + tip + ">" + yn(los, good) + "</span>";
+      if (said != null && said !== los)
+        h += ' <span class="tag warn" title="what the companion reports">companion: ' + (said ? "yes" : "no") + "</span>";
+      return h;
+    }
+    if (said != null) return yn(said, good) + ' <span class="small">(companion)</span>';
+    return '<span class="small">?</span>';
   }
   function fmtAge(a) { return a == null ? "never" : a < 10 ? a.toFixed(1) + " s" : Math.round(a) + " s"; }
   function yn(v, good) {
@@ -114,8 +119,9 @@
       ctx.fillStyle = c; ctx.beginPath();
       ctx.moveTo(s, 0); ctx.lineTo(-s * 0.7, s * 0.6); ctx.lineTo(-s * 0.4, 0); ctx.lineTo(-s * 0.7, -s * 0.6);
       ctx.closePath(); ctx.fill(); ctx.restore();
-      if (u.in_area != null) {
-        ctx.strokeStyle = u.in_area ? "#52d273" : "#ff4d4d"; ctx.lineWidth = 2;
+      const ia = u.in_area_los != null ? u.in_area_los : u.in_area;
+      if (ia != null) {
+        ctx.strokeStyle = ia ? "#52d273" : "#ff4d4d"; ctx.lineWidth = 2;
         ctx.beginPath(); ctx.arc(X(x), Y(y), 13, 0, 2 * Math.PI); ctx.stroke();
       }
       ctx.fillStyle = c; ctx.font = "bold 12px system-ui";
@@ -223,8 +229,8 @@
         (u.alive === false ? '<span class="tag offline">OFFLINE</span>' : "");
       tr.innerHTML = '<td><span class="sw" style="background:' + colour(u.id) + '"></span>' + esc(u.id) + tags + "</td>" +
         '<td class="state"><span class="badge ' + esc(u.state || "unknown") + '">' + esc(u.state || "no status") + "</span></td>" +
-        '<td class="in_area">' + yn(u.in_area, true) + disagree(u.in_area, u.in_area_los, "in", "out") + "</td>" +
-        '<td class="leaves">' + yn(u.leaves_area_in_horizon, false) + disagree(u.leaves_area_in_horizon, u.leaves_los, "leaves", "stays") + "</td>" +
+        '<td class="in_area">' + areaCell(u.in_area_los, u.in_area, true) + "</td>" +
+        '<td class="leaves">' + areaCell(u.leaves_los, u.leaves_area_in_horizon, false) + "</td>" +
         '<td class="solve">' + (u.solve_ms == null ? "-" : u.solve_ms.toFixed(0) + " ms") + "</td>" +
         '<td class="age">' + fmtAge(u.status_age_s) + "</td>";
       tb.appendChild(tr);
