@@ -66,3 +66,10 @@ def test_exact_orbit_source_is_an_orbit_source(params):
     assert lk.std_m[0] == 0.0
     one = desired_orbit(m, xy[0], params)
     assert lk.height_m[0] == one.height_m and lk.centre_xy_m[0, 0] == one.centre_x_m
+
+
+def test_empty_batches(params):
+    m = empty_map()
+    r = desired_orbits(m, np.zeros((0, 2)), params)
+    assert len(r) == 0 and r.centre_xy_m.shape == (0, 2)
+    assert ExactOrbitSource(m, params).lookup(np.zeros((0, 2))).valid.shape == (0,)
