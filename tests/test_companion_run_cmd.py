@@ -123,3 +123,13 @@ def test_runs_against_a_scripted_autopilot_and_reports(table, tmp_path):
     assert any("waiting" in t for t in texts) and any("stopped" in t for t in texts)
     assert not peer.of_type("SET_ATTITUDE_TARGET")  # nothing commanded without a track
     assert tlog.stat().st_size > 0
+
+
+def test_busy_mavlink_port_is_a_clear_error(table, capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        assert main(base(table, **{"--mavlink": f"udpin:127.0.0.1:{port}"})) == 4
+    assert "cannot open MAVLink" in capsys.readouterr().err

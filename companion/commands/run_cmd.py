@@ -3,7 +3,8 @@
 Validates every input (params, table, MAVLink connection, ids, Zenoh config, origin, log
 paths) before it touches a link, then: opens MAVLink (own heartbeat, comp 191) and Zenoh,
 waits for the autopilot, and runs the 2 Hz loop until SIGINT/SIGTERM, ``--duration`` or
-``--max-ticks``. Exit codes: 0 done, 2 bad input, 3 no autopilot within ``--wait-autopilot``.
+``--max-ticks``. Exit codes: 0 done, 2 bad input, 3 no autopilot within ``--wait-autopilot``,
+4 a link could not be opened (busy port, missing serial device, Zenoh endpoint in use).
 """
 
 from __future__ import annotations
@@ -196,12 +197,17 @@ def run(args: argparse.Namespace) -> int:
         elif args.log:
             log_out = stack.enter_context(Path(args.log).open("a", encoding="utf-8"))
         wd = stack.enter_context(Watchdog.from_environ())
-        link = stack.enter_context(MavlinkLink(
-            cfg["spec"], clock=clock, origin=cfg["origin"],
-            timeout_s=params.companion.mavlink_timeout_s, target_system=args.target_system,
-            tlog_path=args.tlog, on_time=ext.set if ext is not None else None,
-            use_telemetry_time=telemetry,
-        ))
+        try:
+            link = stack.enter_context(MavlinkLink(
+                cfg["spec"], clock=clock, origin=cfg["origin"],
+                timeout_s=params.companion.mavlink_timeout_s, target_system=args.target_system,
+                tlog_path=args.tlog, on_time=ext.set if ext is not None else None,
+                use_telemetry_time=telemetry,
+            ))
+        except OSError as exc:  # port busy, serial device missing
+            print(f"relay-companion run: cannot open MAVLink {cfg['spec']}: {exc}",
+                  file=sys.stderr)
+            return 4
         link.start()
         log.info("MAVLink %s open; waiting for the autopilot", cfg["spec"])
         t_wait = time.monotonic()
@@ -214,9 +220,13 @@ def run(args: argparse.Namespace) -> int:
         if stop.is_set():
             return 0
         log.info("autopilot: %s (system %s)", link.autopilot, link.decoder.target_system)
-        zl = stack.enter_context(ZenohLink(cfg["zopts"], mission=params.mission.name,
-                                           uav_id=args.uav_id, pair_id=args.pair_id,
-                                           now=lambda: clock.now() + offset))
+        try:
+            zl = stack.enter_context(ZenohLink(cfg["zopts"], mission=params.mission.name,
+                                               uav_id=args.uav_id, pair_id=args.pair_id,
+                                               now=lambda: clock.now() + offset))
+        except Exception as exc:  # zenoh raises its own error type (e.g. a busy --listen)
+            print(f"relay-companion run: cannot open Zenoh: {exc}", file=sys.stderr)
+            return 4
 
         def factory(kind: str) -> Any:
             return make_adapter(kind, link, params, cfg["origin"],
