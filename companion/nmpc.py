@@ -74,6 +74,11 @@ QP_SOLVERS: dict[str, dict[str, Any]] = {
 }
 
 
+# "auto" compiles up to this horizon: the single-shooting code grows with N^2 and gcc takes
+# a few seconds at N = 6, tens of seconds at N = 12 and many minutes at N = 20 on a busy box
+CODEGEN_MAX_HORIZON = 12
+
+
 def jit_available() -> bool:
     """True if a C compiler is on PATH for generated solver code (the board may have none)."""
     return _compiler() is not None
@@ -222,6 +227,11 @@ class Nmpc:
                 if backend == "codegen":
                     raise RuntimeError("code generation is only supported for sqpmethod")
                 self.backend_note = "IPOPT is not code-generated: interpreted"
+            elif backend == "auto" and self._n > CODEGEN_MAX_HORIZON:
+                self.backend_note = (
+                    f"N = {self._n} > {CODEGEN_MAX_HORIZON}: the generated code would take "
+                    "minutes to compile; interpreted"
+                )
             else:
                 try:
                     self._fn = compile_function(self._fn, cache_dir or default_cache_dir())
