@@ -63,6 +63,14 @@ def test_holds_45_deg_coordinated_turn_radius_near_theory(fdm: Fdm) -> None:
     assert abs(r_fit - r) / r < 0.05
 
 
+def test_sustains_a_50_deg_bank_at_20_m_s(fdm: Fdm) -> None:
+    fdm.trim(20.0, bank_rad=math.radians(50.0))
+    track = _fly(fdm, 5.0)
+    assert all(abs(math.degrees(s.roll_rad) - 50.0) < 4.0 for s in track)
+    assert all(s.alpha_rad < math.radians(10.0) for s in track)
+    assert abs(track[-1].alt_amsl_m - track[0].alt_amsl_m) < 4.0
+
+
 def test_climbs_at_least_2_m_s(fdm: Fdm) -> None:
     fdm.trim(20.0, throttle=1.0)
     track = _fly(fdm, 5.0)
