@@ -302,6 +302,8 @@ def test_port_convention_and_bad_config() -> None:
         VehicleConfig(start="water")
     with pytest.raises(VehicleConfigError, match="unknown ardupilot parameter"):
         World([_cfg(params={"NO_SUCH": 1.0})])
+    with pytest.raises(VehicleConfigError, match="not a finite"):
+        World([_cfg(params={"GUIDED_TIMEOUT": float("nan")})])
     with pytest.raises(ValueError, match="system ids"):
         World([_cfg(), _cfg()])
 

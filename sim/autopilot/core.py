@@ -152,6 +152,8 @@ class Vehicle:
         for k, val in cfg.params.items():
             if k not in self.params:
                 raise VehicleConfigError(f"unknown {personality.name} parameter {k!r}")
+            if not math.isfinite(float(val)):
+                raise VehicleConfigError(f"parameter {k} = {val!r} is not a finite number")
             self.params[k] = float(val)
         self.fdm = Fdm()
         self.fdm.set_seed(cfg.seed)
