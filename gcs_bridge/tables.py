@@ -348,6 +348,7 @@ def build_from_function(
         height_inflate_std=tp.height_inflate_std, gp=gp_info,
         meta={"area_m": [x0, y0, x1, y1], "n_train": int(len(train_xy)),
               "n_train_ok": int(t_ok.sum()), "params_source": params.source,
+              "orbit_radius_m": params.orbit.r_d_m,
               "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **(meta or {})},
     )
     timings["write"] = time.perf_counter() - t3
