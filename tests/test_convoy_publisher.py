@@ -136,15 +136,15 @@ def test_cli_roundtrip_between_processes_wall_time(tmp_path):
         s.declare_subscriber(m.key_track("rt"), lambda smp: got.append(m.decode_track(smp.payload.to_bytes())))
         proc = subprocess.run(
             [*RELAY_GCS, "convoy", "--route", str(path), "--mission", "rt", "--rate", "20",
-             "--count", "30", "--start-s", repr(start), "--connect", ep],
+             "--count", "40", "--start-s", repr(start), "--connect", ep],
             env=_env(), capture_output=True, text=True, timeout=60)
         time.sleep(0.1)
     assert proc.returncode == 0, proc.stderr
     assert "publishing route:drive on convoy-relay/rt/convoy/track at 20 Hz (wall time)" in proc.stdout
-    assert "done: 30 messages" in proc.stdout
+    assert "done: 40 messages" in proc.stdout
     assert len(got) >= 10  # the first few may go out before the link is up
     seqs = [g.seq for g in got]
-    assert seqs == sorted(seqs) and seqs[-1] == 30
+    assert seqs == sorted(seqs) and seqs[-1] == 40
     for g in got:
         p = g.recent[-1]
         want = route.position_at(p.t_s - start)
@@ -242,11 +242,11 @@ def test_cli_nmea_lost_fix_is_flagged_end_to_end(tmp_path):
     lost = make_sentence("GPGGA,120001.00,,,,,0,00,,,M,,M,,")
 
     def gps() -> None:
+        """Good fixes until a good track has come back, then a lost fix (whatever the load)."""
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            i = 0
             while not stop.is_set():
-                tx.sendto((good if i < 40 else lost).encode(), ("127.0.0.1", nmea_port))
-                i += 1
+                fix_seen = any(g.fix_ok for g in got)
+                tx.sendto((lost if fix_seen else good).encode(), ("127.0.0.1", nmea_port))
                 time.sleep(0.02)
 
     with open_session(ZenohOptions(mode="peer", listen=(ep,))) as s:
@@ -256,7 +256,7 @@ def test_cli_nmea_lost_fix_is_flagged_end_to_end(tmp_path):
         try:
             proc = subprocess.run(
                 [*RELAY_GCS, "convoy", "--nmea", f"udp:127.0.0.1:{nmea_port}", "--origin",
-                 "51.9037117,4.4484964", "--mission", "nm", "--rate", "10", "--duration", "2.5",
+                 "51.9037117,4.4484964", "--mission", "nm", "--rate", "10", "--duration", "4",
                  "--connect", ep], env=_env(), capture_output=True, text=True, timeout=60)
         finally:
             stop.set()
