@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.messages import ConvoyTrackMsg
+from companion.messages import MIN_POINT_DT_S, ConvoyTrackMsg
 
 FloatArray = NDArray[np.float64]
 
@@ -102,7 +102,7 @@ class ConvoyTrack:
         self._msg = msg
         self._recent_t = np.array([p.t_s for p in msg.recent], dtype=float)
         self._recent_xy = np.array([[p.x_m, p.y_m] for p in msg.recent], dtype=float)
-        planned = [p for p in msg.planned if p.t_s > last_t]
+        planned = [p for p in msg.planned if p.t_s >= last_t + MIN_POINT_DT_S]
         self._plan_t = np.array([last_t] + [p.t_s for p in planned], dtype=float)
         self._plan_xy = np.vstack(
             [self._recent_xy[-1:], np.array([[p.x_m, p.y_m] for p in planned]).reshape(-1, 2)]

@@ -18,6 +18,7 @@ from typing import Any
 
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_POINTS = 2000
+MIN_POINT_DT_S = 1e-6  # successive point times at least this far apart
 PREFIX = "convoy-relay"
 
 TRACK_SCHEMA = "convoy-relay/convoy-track"
@@ -203,8 +204,9 @@ def _rows(obj: dict[str, Any], key: str, width: int, *, allow_empty: bool) -> li
             if abs(x) > 1e10:
                 raise PayloadError("field", f"'{key}'[{i}] has an absurd value {x!r}")
             vals.append(float(x))
-        if vals[0] <= last_t:
-            raise PayloadError("time", f"'{key}' times must strictly increase (at index {i})")
+        if not vals[0] >= last_t + MIN_POINT_DT_S:  # 1e-323 s apart would make slopes infinite
+            raise PayloadError("time", f"'{key}' times must increase by at least "
+                               f"{MIN_POINT_DT_S} s (at index {i})")
         last_t = vals[0]
         out.append(vals)
     return out
