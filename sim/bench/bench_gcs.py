@@ -56,7 +56,7 @@ def _track_latency(n: int) -> dict[str, float]:
             sent_at[0] = time.perf_counter()
             pub.put(payload)
             got.wait(1.0)
-        pub.undeclare()
+        pub.undeclare()  # type: ignore[no-untyped-call]
     return {"latency_ms": 1e3 * statistics.median(lat), "latency_p95_ms": 1e3 * sorted(lat)[int(0.95 * len(lat)) - 1],
             "encode_us": 1e6 * statistics.median(t_enc), "bytes": float(len(payload))}
 
