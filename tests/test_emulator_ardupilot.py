@@ -357,6 +357,16 @@ def test_position_target_local_offset_moves_the_altitude(air: Link) -> None:
     assert any(m.text.startswith("Change alt to") for m in air.log if m.get_type() == "STATUSTEXT")
 
 
+def test_do_change_altitude_moves_the_loiter_point(air: Link) -> None:
+    cmd = mav.MAV_CMD_DO_CHANGE_ALTITUDE
+    assert air.int_(cmd, 150.0, mav.MAV_FRAME_LOCAL_NED) == DENIED
+    assert air.set_mode(LOITER) == A
+    h0 = air.rel_alt_m()
+    assert air.int_(cmd, h0 - 30.0, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT) == A  # any mode
+    air.pump(15.0)
+    assert abs(air.rel_alt_m() - (h0 - 30.0)) < 3.0
+
+
 def test_position_target_takes_only_the_altitude(air: Link) -> None:
     h0 = air.rel_alt_m()
     v = air.w.vehicles[0].vehicle

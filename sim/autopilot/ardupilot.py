@@ -183,6 +183,20 @@ class ArduPlane:
             if ip(c.p1) == 0:
                 v.params["AIRSPEED_CRUISE"] = float(c.p2)
             return ACCEPTED
+        if cmd == mav.MAV_CMD_DO_CHANGE_ALTITUDE:
+            # param1 altitude, param2 frame: moves the current target point's altitude
+            frame = ip(c.p2)
+            if frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+                base = v.home_alt_amsl_m
+            elif frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
+                base = 0.0
+            else:
+                return DENIED
+            if not math.isfinite(c.p1):
+                return DENIED
+            if v.loiter is not None:
+                v.loiter.alt_amsl_m = base + float(c.p1)
+            return ACCEPTED
         if cmd == mav.MAV_CMD_GUIDED_CHANGE_SPEED:
             return self.change_speed(v, c)
         if cmd == mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE:
