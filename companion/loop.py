@@ -23,10 +23,8 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any, Protocol, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -43,6 +41,14 @@ from companion.guidance import (
     GuidanceStatus,
     PairPlan,
 )
+from companion.loop_ports import (
+    Bus,
+    LoopCounters,
+    VehicleLink,
+    fixed_lookup,
+    in_orbit_tube,
+    json_safe,
+)
 from companion.params import Params
 from companion.supervisor import STATUS_STATE, Decision, Observation, State, Supervisor
 
@@ -54,66 +60,6 @@ SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
 # OFFBOARD back inside it gets a stream PX4 just accepted as live but that has stopped, and
 # PX4 fails safe to RTL 1.1 s later (seen in SITL with a 2 s quiet period).
 RELEASE_QUIET_S = 0.0
-
-
-class VehicleLink(Protocol):
-    """What the loop needs of :class:`companion.mavlink_link.MavlinkLink`."""
-
-    @property
-    def autopilot(self) -> str: ...
-
-    @property
-    def counters(self) -> dict[str, int]: ...
-
-    def silent(self) -> bool: ...
-
-    def state(self) -> VehicleState | None: ...
-
-    def statustext(self, severity: int, text: str) -> bool: ...
-
-    def named_value_float(self, name: str, value: float) -> bool: ...
-
-
-class Bus(Protocol):
-    """What the loop needs of :class:`companion.zenoh_link.ZenohLink`."""
-
-    pair_alive: bool
-
-    def take_tracks(self) -> list[Any]: ...
-
-    def pair_plan(self) -> Any: ...
-
-    def publish_plan(self, msg: m.PlanMsg) -> bool: ...
-
-    def publish_status(self, msg: m.StatusMsg) -> bool: ...
-
-    def counters_copy(self) -> dict[str, int]: ...
-
-
-@dataclass(slots=True)
-class LoopCounters:
-    ticks: int = 0
-    overruns: int = 0
-    missed_ticks: int = 0
-    commands: int = 0
-    refused: int = 0
-    track_rejected: dict[str, int] = field(default_factory=dict)
-    guidance_status: dict[str, int] = field(default_factory=dict)
-    guidance_errors: int = 0
-    lookup_errors: int = 0
-    hand_backs: int = 0
-    releases: int = 0
-    tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
-
-    def flat(self) -> dict[str, int]:
-        out = {"ticks": self.ticks, "overruns": self.overruns, "missed_ticks": self.missed_ticks,
-               "commands": self.commands, "refused": self.refused,
-               "guidance_errors": self.guidance_errors, "lookup_errors": self.lookup_errors,
-               "hand_backs": self.hand_backs,
-               "releases": self.releases}
-        out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
-        out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
-        return out
 
 
 AdapterFactory = Callable[[str], Adapter]
@@ -170,6 +116,7 @@ class Companion:
         self.last_orbit: Orbit | None = None  # the last valid orbit at the convoy's cell
         self.hold_orbit: Orbit | None = None  # the orbit held while the track is stale
         self.last_output: GuidanceOutput | None = None
+        self.last_convoy_xy: tuple[float, float] | None = None
         self.last_decision: Decision | None = None
         self.last_sent: list[Sent] = []
         self._seq = 0
@@ -224,8 +171,9 @@ class Companion:
         times = np.asarray(state.stamp_s + self.offset + ts * np.arange(n + 1), dtype=np.float64)
         if hold:
             o = self.hold_orbit or self.last_orbit
-            return (_fixed_lookup(o, n + 1) if o is not None else None), False
+            return (fixed_lookup(o, n + 1) if o is not None else None), False
         pred = self.track.predict(times, self.mission_now())
+        self.last_convoy_xy = (float(pred.xy_m[0, 0]), float(pred.xy_m[0, 1]))
         lk = self.orbits.lookup(pred.xy_m)
         valid = np.asarray(lk.valid, dtype=bool) & np.isfinite(lk.height_m)
         now_valid = bool(valid[0])
@@ -233,7 +181,7 @@ class Companion:
             self.last_orbit = Orbit(float(lk.centre_xy_m[0, 0]), float(lk.centre_xy_m[0, 1]),
                                     float(lk.height_m[0]), self.p.orbit.r_d_m)
         elif self.last_orbit is not None:  # convoy outside the table: hold the last valid orbit
-            return _fixed_lookup(self.last_orbit, n + 1), False
+            return fixed_lookup(self.last_orbit, n + 1), False
         self.hold_orbit = self.last_orbit
         if not valid.any():
             return None, False
@@ -390,14 +338,25 @@ class Companion:
                 sev = SEVERITY_INFO if d.state == State.ENGAGED else SEVERITY_WARNING
                 self.link.statustext(sev, text)
                 self._last_text = (text, now)
-        orbit = self.last_orbit if d.command else None
-        err = in_area = None
+        orbit = None
+        if d.command and lookup is not None and bool(lookup.valid[0]):
+            orbit = Orbit(float(lookup.centre_xy_m[0, 0]), float(lookup.centre_xy_m[0, 1]),
+                          float(lookup.height_m[0]), self.p.orbit.r_d_m)
+        err = in_area = leaves = None
         if orbit is not None and state is not None:
             r = math.hypot(state.x_m - orbit.centre_x_m, state.y_m - orbit.centre_y_m)
             err = abs(r - orbit.radius_m)
-            in_area = err <= 0.5 * orbit.radius_m and state.z_m >= orbit.height_m - 10.0
+            in_area = in_orbit_tube(state.x_m, state.y_m, state.z_m, orbit.centre_x_m,
+                               orbit.centre_y_m, orbit.height_m, orbit.radius_m)
             self.link.named_value_float("orb_err", err)
             self.link.named_value_float("in_area", 1.0 if in_area else 0.0)
+            if out is not None and lookup is not None:
+                pos = out.plan.positions()
+                n = min(len(pos), len(lookup.height_m))
+                leaves = not all(in_orbit_tube(
+                    float(pos[k, 0]), float(pos[k, 1]), float(pos[k, 2]),
+                    float(lookup.centre_xy_m[k, 0]), float(lookup.centre_xy_m[k, 1]),
+                    float(lookup.height_m[k]), orbit.radius_m) for k in range(n))
         if out is not None:
             self.link.named_value_float("solve_ms", out.solve_time_s * 1e3)
         if self.bus is None:
@@ -415,6 +374,7 @@ class Companion:
             orbit=(orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
             if orbit else None,
             in_area=in_area,
+            leaves_area_in_horizon=leaves,
             solve_ms=out.solve_time_s * 1e3 if out else None,
             counters={k: v for k, v in list(counters.items())[:64]},
         ))
@@ -438,17 +398,20 @@ class Companion:
         if lookup is not None:
             rec["orbit0"] = [round(float(v), 2) for v in (*lookup.centre_xy_m[0],
                                                            lookup.height_m[0])]
+        if self.last_convoy_xy is not None:
+            rec["convoy"] = [round(v, 2) for v in self.last_convoy_xy]
         if out is not None:
             c = out.command
             rec["cmd"] = [round(v, 3) for v in (c.airspeed_m_s, c.turn_rate_rad_s,
                                                 c.climb_rate_m_s)]
             rec["u_wgamma"] = round(c.path_angle_rate_rad_s, 4)  # Table II's u_gamma effort
             rec["guidance"] = "approach" if self.approaching else out.status.value
+            rec["plan"] = [[round(float(v), 1) for v in row] for row in out.plan.positions()]
             rec["solve_ms"] = round(out.solve_time_s * 1e3, 2)
         if sent:
             rec["sent"] = [{"kind": s.kind, **{k: round(v, 4) for k, v in s.values.items()},
                             **({"clamped": list(s.clamped)} if s.clamped else {})} for s in sent]
-        self.log_file.write(json.dumps(_finite(rec), allow_nan=False, default=str) + "\n")
+        self.log_file.write(json.dumps(json_safe(rec), allow_nan=False, default=str) + "\n")
         self.log_file.flush()
 
     # --- pacing ---------------------------------------------------------------------------
@@ -483,23 +446,3 @@ class Companion:
             except Exception as exc:
                 log.warning("stream failed: %s", exc)
             self.clock.sleep_until(min(next_tick, now + self.stream_period_s))
-
-
-def _finite(x: Any) -> Any:
-    """JSON-safe: non-finite floats become null (a NaN command is logged, not a crash)."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    return x
-
-
-def _fixed_lookup(o: Orbit, n: int) -> OrbitLookup:
-    return OrbitLookup(
-        centre_xy_m=np.tile([o.centre_x_m, o.centre_y_m], (n, 1)).astype(float),
-        height_m=np.full(n, o.height_m),
-        std_m=np.zeros(n),
-        valid=np.ones(n, dtype=bool),
-    )

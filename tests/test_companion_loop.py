@@ -152,6 +152,10 @@ def test_engages_in_guided_and_commands_through_the_adapter(rig):
     assert {"orb_err", "in_area", "solve_ms"} <= set(link.values)
     lines = [json.loads(x) for x in log.getvalue().splitlines()]
     assert lines[-1]["state"] == "engaged" and "cmd" in lines[-1] and lines[-1]["sent"]
+    assert len(lines[-1]["plan"]) == 7 and lines[-1]["convoy"] == [0.0, 0.0]
+    st = bus.statuses[-1]
+    assert st.orbit == (0.0, 30.0, 80.0, 45.0) and st.in_area is True  # 60 m from the centre
+    assert st.leaves_area_in_horizon is not None
 
 
 def test_pilot_takes_the_mode_stops_at_once(rig):
