@@ -137,20 +137,34 @@ def test_relay_point_command_computes_writes_and_publishes(tmp_path):
         s.bind(("127.0.0.1", 0))
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     got: list[RelayPoint] = []
+    queried: list[RelayPoint] = []
     with open_session(ZenohOptions(mode="peer", listen=(ep,))) as z:
         z.declare_subscriber(key_relay_point("rp"), lambda smp: got.append(decode_relay_point(smp.payload.to_bytes())))
-        proc = subprocess.run(
+        proc = subprocess.Popen(
             [sys.executable, "-c", "import sys; from gcs_bridge.cli import main; sys.exit(main())",
              "relay-point", "--gcs", "0,0,10", "--route", str(route), "--map", str(_map_file(tmp_path)),
-             "--out", str(out), "--publish", "--mission", "rp", "--count", "10", "--period", "0.1", "--step", "2",
+             "--out", str(out), "--publish", "--mission", "rp", "--count", "20", "--period", "0.1", "--step", "2",
              "--connect", ep], env=dict(os.environ, PYTHONPATH=str(ROOT)),
-            capture_output=True, text=True, timeout=120)
-        time.sleep(0.1)
-    assert proc.returncode == 0, proc.stderr
-    assert "relay loiter point:" in proc.stdout and "whole chain" in proc.stdout
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 120
+            while not got and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            # a late joiner asks instead of waiting for the next put
+            for reply in z.get(key_relay_point("rp"), timeout=5.0):
+                if reply.ok is not None:
+                    queried.append(decode_relay_point(reply.ok.payload.to_bytes()))
+            stdout, stderr = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        proc_rc = proc.returncode
+    assert proc_rc == 0, stderr
+    assert "relay loiter point:" in stdout and "whole chain" in stdout
     doc = json.loads(out.read_text())
     assert doc["chain"]["connected_direct"] == 0.0 and doc["chain"]["connected_with_relay"] > 0.3
     assert got and got[-1].x_m == doc["relay_point"]["x_m"]
+    assert queried and queried[0] == got[-1]
 
 
 def test_relay_point_command_bad_input(capsys, tmp_path):
