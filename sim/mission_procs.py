@@ -8,6 +8,7 @@ next to ``sys.executable``), falling back to ``python -m <package>.cli``.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import signal
@@ -94,7 +95,15 @@ class Children:
             raise MissionError(f"cannot start {name} ({argv[0]}): {exc}") from exc
         child = Child(name, list(argv), log_path, proc, log_file, critical)
         self.children.append(child)
+        self._write_index()
         return child
+
+    def _write_index(self) -> None:
+        """``processes.json``: every child's name, pid and command (for people and tests)."""
+        doc = [{"name": c.name, "pid": c.proc.pid, "argv": c.argv, "log": c.log_path.name}
+               for c in self.children]
+        with contextlib.suppress(OSError):
+            (self.log_dir / "processes.json").write_text(json.dumps(doc, indent=1) + "\n")
 
     def check(self) -> None:
         """Raise if a critical child has exited."""

@@ -139,3 +139,47 @@ def test_mission_px4(mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
     case, table = mission_inputs
     run = _fly(case, table, tmp_path / "px4", "px4")
     _check_run(run, tmp_path / "px4")
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_logs(
+        mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
+    """SIGINT to ``relay-sim mission`` mid-flight: exit 130, no child left, logs kept."""
+    import os
+    import signal
+    import time
+
+    case, table = mission_inputs
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "mission", case, "--table", str(table), "--out",
+         str(out), "--duration", "60", "--no-monitor", "--no-relay"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        seen = ""
+        assert proc.stdout is not None
+        while "convoy" not in seen or "starts at sim" not in seen:  # flying: every child up
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, f"mission ended early:\n{seen}"
+            seen += line
+            assert time.monotonic() < deadline, seen
+        kids = json.loads((out / "logs" / "processes.json").read_text())
+        assert {k["name"] for k in kids} >= {"world", "convoy", "companion-uav1",
+                                             "companion-uav2"}
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, seen + rest
+    assert "every process stopped, logs kept" in rest
+    for k in kids:
+        try:
+            os.kill(k["pid"], 0)
+            alive = Path(f"/proc/{k['pid']}/stat").read_text().split()[2] != "Z"
+        except (ProcessLookupError, OSError):
+            alive = False
+        assert not alive, f"{k['name']} (pid {k['pid']}) survived the interrupt"
+    assert (out / "logs" / "truth.jsonl").stat().st_size > 0
+    assert (out / "logs" / "uav1-ticks.jsonl").stat().st_size > 0
