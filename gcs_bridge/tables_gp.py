@@ -132,19 +132,6 @@ def _at_bound(kernel: Any) -> bool:
     return bool(near_lo[:2].any() or near_hi.any())
 
 
-def loo_residuals(gp: Any) -> FloatArray:
-    """Leave-one-out residuals of a fitted GP at its training nodes, in target units:
-    r_i = [K^-1 y]_i / [K^-1]_ii (Rasmussen & Williams Eq. 5.12), (n,) or (n, k)."""
-    from scipy.linalg import solve_triangular
-
-    n = gp.L_.shape[0]
-    linv = solve_triangular(gp.L_, np.eye(n), lower=True)
-    kinv_diag = np.einsum("ij,ij->j", linv, linv)
-    alpha = np.asarray(gp.alpha_)
-    r = alpha / (kinv_diag if alpha.ndim == 1 else kinv_diag[:, None])
-    return np.asarray(r * gp._y_train_std, dtype=np.float64)
-
-
 def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
     """GP predictive std at ``pts``: exact at the nodes of a ``step_m`` lattice anchored at
     the points' lower-left corner and bilinear between them (the std is smooth on the scale
@@ -157,7 +144,9 @@ def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
     i0 = np.floor(g + 1e-9).astype(np.int64)
     f = np.clip(g - i0, 0.0, 1.0)
     corners = np.concatenate([i0 + d for d in ((0, 0), (1, 0), (0, 1), (1, 1))])
-    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    span = int(corners[:, 1].max()) + 1
+    ukey, inv = np.unique(corners[:, 0] * span + corners[:, 1], return_inverse=True)
+    uniq = np.column_stack([ukey // span, ukey % span])
     need = np.zeros(len(uniq), dtype=bool)
     inv = inv.reshape(4, len(pts))
     # a corner is needed only where its bilinear weight is non-zero
@@ -194,13 +183,9 @@ def fit_tile(task: TileTask) -> TileResult:
         h = gp_h.predict(xp)
         s = predict_std(gp_h, xp, task.std_step_m)
         off = gp_c.predict(xp)
-        rh = loo_residuals(gp_h)
-        rc = np.linalg.norm(loo_residuals(gp_c).reshape(n, 2), axis=1)
     hyper = {
         "n_train": n, "n_hyper": min(n, task.hyper_subset),
         "height": _describe(gp_h), "centre_offset": _describe(gp_c),
-        "loo_rmse_height_m": float(np.sqrt(np.mean(rh**2))),
-        "loo_rmse_centre_m": float(np.sqrt(np.mean(rc**2))),
     }
     return TileResult(
         task.index,
