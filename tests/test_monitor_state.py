@@ -208,3 +208,15 @@ def test_chain_what_if_with_the_published_relay_point():
     st.on_status(KEY.format("relay"), status("relay", 1, position_m=(250.0, 0.0, 60.0)))
     ch = st.snapshot()["chain"]
     assert ch["state"] == "connected" and "with_relay_point" not in ch
+
+
+def test_a_failing_snapshot_is_a_500_not_a_dead_server():
+    def broken_link(a, b):
+        raise RuntimeError("LOS model exploded")
+
+    st = MonitorState(ManualClock(), gcs_xyz=(0.0, 0.0, 10.0), link=broken_link)
+    st.on_track(track(1, 10.0, 0.0))
+    with MonitorServer(st, map_json(wall_map()), port=0) as srv:
+        code, _, _ = _get(srv.url + "api/state")
+        assert code == 500 and st.bad["snapshot/error"] == 1
+        assert _get(srv.url)[0] == 200  # the server still serves

@@ -124,7 +124,14 @@ def _make_handler(srv: MonitorServer) -> type[BaseHTTPRequestHandler]:
                 page = (STATIC / "index.html").read_text(encoding="utf-8")
                 self._send(200, page.replace("{{TITLE}}", srv.title).encode(), _TYPES[".html"])
             elif path == "/api/state":
-                self._send(200, srv.state.snapshot_json(), "application/json")
+                try:
+                    body = srv.state.snapshot_json()
+                except Exception as exc:  # never take the page down; say what failed
+                    srv.state.bad["snapshot/error"] += 1
+                    msg = json.dumps({"error": f"{type(exc).__name__}: {exc}"[:300]}).encode()
+                    self._send(500, msg, "application/json")
+                    return
+                self._send(200, body, "application/json")
             elif path == "/api/map":
                 self._send(200, srv.map_bytes, "application/json")
             elif path.startswith("/static/"):
