@@ -258,7 +258,14 @@
     const conn = document.getElementById("conn");
     try {
       const r = await fetch("/api/state", { cache: "no-store" });
-      if (!r.ok) throw new Error("HTTP " + r.status);
+      if (!r.ok) {
+        let why = "HTTP " + r.status;
+        try { why = (await r.json()).error || why; } catch (e) { /* not JSON */ }
+        dbg.errors++;
+        conn.className = "badge bad"; conn.textContent = "monitor error: " + why;
+        setTimeout(poll, 1000);
+        return;
+      }
       state = await r.json();
       dbg.lastState = state; dbg.updates++;
       conn.className = "badge ok"; conn.textContent = "live";
