@@ -227,7 +227,10 @@ class TelemetryDecoder:
         return "ack"
 
     def _statustext(self, msg: Any) -> str:
-        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+        raw = msg.text
+        if not isinstance(raw, str | bytes | bytearray):  # bytes(int) would allocate int bytes
+            raise TypeError(f"STATUSTEXT text of type {type(raw).__name__}")
+        text = raw if isinstance(raw, str) else bytes(raw[:50]).decode("ascii", "replace")
         self.statustexts = [*self.statustexts[-19:], text.rstrip("\x00")]
         return "statustext"
 
