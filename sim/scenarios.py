@@ -124,11 +124,21 @@ def run_case(
     res = run_closed_loop(gs, route, src, params, duration_s=sc.duration_s, no_fly=sc.no_fly,
                           progress=progress)
     wall = time.perf_counter() - t0
+    from sim.metrics import visible_mask
+
+    vis = visible_mask(res, umap, params)
+    flown: dict[str, Any] | None = None
     if src is not truth:  # score against the exact orbits at the true convoy positions
+        flown = table2_row(res, umap, params, visible=vis)
         look = truth.lookup(res.convoy_xy_m)
         res.orbit_centre_xy_m, res.orbit_height_m = look.centre_xy_m, look.height_m
         res.orbit_valid = np.asarray(look.valid, dtype=bool)
-    metrics = table2_row(res, umap, params)
+    metrics = table2_row(res, umap, params, visible=vis)
+    if flown is not None:
+        # the same run scored against the orbits it flew by (the table's), as the paper's
+        # GP-table runs were
+        metrics["vs_flown_orbits"] = {k: flown[k] for k in ("orbit_distance_m", "height_m",
+                                                            "angular_separation_deg")}
     metrics["no_fly_min_clearance_m"] = no_fly_clearance(res, sc.no_fly)
     metrics["counters"] = res.counters
     st = res.solve_time_s.ravel()

@@ -202,3 +202,25 @@ def test_relay_sim_run_rejects_bad_arguments(tmp_path) -> None:
 def test_orbit_lookup_shape_is_kept(params) -> None:
     o = SyntheticOrbitSource(40.0).lookup(np.zeros((3, 2)))
     assert isinstance(o, OrbitLookup) and o.centre_xy_m.shape == (3, 2)
+
+
+def test_run_case_scores_against_exact_orbits_when_flying_by_another_source(params, umap) -> None:
+    from sim.scenarios import exact_orbits, run_case
+
+    truth = exact_orbits(umap, params)
+    # fly by an orbit source that is 10 m off the exact one: scored against exact, and
+    # against the flown orbits separately
+    class Shifted:
+        def lookup(self, xy):
+            o = truth.lookup(xy)
+            return OrbitLookup(o.centre_xy_m + np.array([10.0, 0.0]), o.height_m, o.std_m, o.valid)
+
+    r = run_case("case3", "lvfg", params, umap=umap, orbit_source=Shifted(), orbits_label="shifted", truth=truth)
+    flown = r.metrics["vs_flown_orbits"]["orbit_distance_m"]
+    assert flown < r.metrics["orbit_distance_m"]
+    look = truth.lookup(r.result.convoy_xy_m)
+    np.testing.assert_allclose(r.result.orbit_centre_xy_m, look.centre_xy_m)
+    with pytest.raises(ValueError, match="unknown case"):
+        run_case("case7", "lvfg", params, umap=umap)
+    with pytest.raises(ValueError, match="guidance"):
+        run_case("case3", "pid", params, umap=umap, truth=truth)

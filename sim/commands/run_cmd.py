@@ -97,6 +97,10 @@ def format_metrics(doc: dict[str, Any]) -> str:
         v = m[key]
         s = f"{v[0]}/{v[1]} ({v[2]})" if isinstance(v, list) else f"{v:.2f}"
         lines.append(f"  {label:48s} {s}")
+    if m.get("vs_flown_orbits"):
+        f = m["vs_flown_orbits"]
+        lines.append(f"  {'vs the orbits flown: distance / height (m)':48s} {f['orbit_distance_m']:.2f} / "
+                     f"{f['height_m']:.2f}")
     if m.get("no_fly_min_clearance_m") is not None:
         lines.append(f"  {'no-fly zone: smallest clearance (m, <0 = inside)':48s} {m['no_fly_min_clearance_m']:.2f}")
     c = m["counters"]

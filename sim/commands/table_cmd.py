@@ -61,6 +61,13 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=2, default=float))
         return 0
     print(markdown_table(rows, METRIC_LABELS, PAPER_TABLE2, TABLE_CASES))
+    if any("vs_flown_orbits" in r for r in rows.values()):
+        print("\nthe same runs scored against the orbits flown (the table's), not the exact ones:")
+        for k, row in rows.items():
+            f = row.get("vs_flown_orbits")
+            if f:
+                print(f"  {k:16s} orbit distance {f['orbit_distance_m']:.2f} m, height {f['height_m']:.2f} m, "
+                      f"angular separation {f['angular_separation_deg']:.2f} deg")
     nfz = rows.get("case1-nfz/nmpc")
     if nfz:
         print(f"\nCase 1 + no-fly zone (NMPC): orbit distance {nfz['orbit_distance_m']:.2f} m, height "
