@@ -155,13 +155,18 @@ def _run_tiles(
             yield fit_tile(t)
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
 
         # spawn: the parent may run numba/OpenMP threads, which fork does not survive
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm) as pool:
             futs = [pool.submit(fit_tile, t) for t in tasks]
-            for f in as_completed(futs):
-                yield f.result()
+            try:
+                for f in as_completed(futs):
+                    yield f.result()
+            except BrokenProcessPool as exc:
+                raise TablesError(f"a GP worker process died ({exc}); out of memory? "
+                                  "try fewer --workers") from exc
 
 
 def _warm() -> None:
