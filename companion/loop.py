@@ -437,7 +437,9 @@ class Companion:
                 if now >= next_tick:
                     next_tick += tick_s
                 now = self.clock.now()
-                if now >= next_tick and not stalled:  # overran its period: skip, no pile-up
+                if now >= next_tick + 10.0 * tick_s:  # the clock jumped (first telemetry
+                    next_tick = now + tick_s       # time, a simulator reset): not overruns
+                elif now >= next_tick and not stalled:  # overran its period: skip, no pile-up
                     missed = int((now - next_tick) // tick_s) + 1
                     self.counters.missed_ticks += missed
                     next_tick += missed * tick_s

@@ -128,6 +128,10 @@ class TelemetryDecoder:
             if ap != mav.MAV_AUTOPILOT_INVALID:
                 self.target_system = src_sys  # the first autopilot heard is ours
                 self.target_component = src_comp
+        if self.target_system is None:  # nothing is trusted before the autopilot's heartbeat
+            with self._lock:
+                self.counters["before_heartbeat"] = self.counters.get("before_heartbeat", 0) + 1
+            return "dropped"
         if src_sys != self.target_system or src_comp != self.target_component:
             self.count("unknown_system", f"{kind} from {src_sys}/{src_comp}")
             return "dropped"

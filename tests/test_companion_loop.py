@@ -424,3 +424,36 @@ def test_px4_release_stops_guidance_at_once_but_keeps_the_priming_stream(params)
     assert pos and all(p[1] & 8 for p in pos)  # only position-hold setpoints, velocity ignored
     lat, lon, _ = ORIGIN.enu_to_mavlink((-20.0, 30.0, 70.0))
     assert abs(pos[0][2] - lat) <= 2 and abs(pos[0][3] - lon) <= 2  # where it is, not the plan
+
+
+def test_run_paces_on_the_injected_clock_and_a_clock_jump_is_not_an_overrun(rig):
+    import threading
+
+    comp, clock, link, bus, _ = rig
+    start = clock.now()
+    jumped = []
+
+    def on_tick(d):
+        feed(bus, clock)
+        if not jumped:  # the first telemetry time arrives: the clock jumps 100 s
+            jumped.append(True)
+            clock.advance(100.0)
+
+    comp.on_tick = on_tick
+    comp.run(threading.Event(), max_ticks=6)
+    assert comp.counters.ticks == 6
+    assert comp.counters.missed_ticks == 0 and comp.counters.overruns == 0
+    assert clock.now() - start == pytest.approx(100.0 + 5 * 0.5, abs=0.11)
+    assert link.of("attitude")  # commanded between (stream) and at the ticks
+
+
+def test_decoder_ignores_everything_before_the_autopilot_heartbeat():
+    from companion.mavlink_telemetry import TelemetryDecoder
+
+    tx = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    rx = mavutil.mavlink.MAVLink(None)
+    dec = TelemetryDecoder(origin=ORIGIN, target_system=None, now=lambda: 0.0)
+    buf = tx.attitude_encode(1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(tx)
+    for msg in rx.parse_buffer(buf):
+        assert dec.handle(msg) == "dropped"
+    assert dec.counters == {"before_heartbeat": 1}
