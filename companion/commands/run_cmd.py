@@ -68,13 +68,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="WGS84 origin of the map's local frame (default: from the table)")
     p.add_argument("--clock", default="monotonic", choices=["monotonic", "telemetry"],
                    help="monotonic in flight; telemetry (autopilot boot time) in SITL")
-    p.add_argument("--guidance", default="nmpc", choices=["nmpc", "lvfg"])
+    p.add_argument("--guidance", default="nmpc", choices=["nmpc", "lvfg"],
+                   help="guidance law (LVFG also flies the approach and every fallback)")
     p.add_argument("--nmpc-suboptimal", default="accept", choices=["accept", "lvfg"],
                    help="an NMPC iterate stopped at max_iter: fly it, or fly LVFG that tick")
-    p.add_argument("--ardupilot-turn", default="roll", choices=list(TURNS))
-    p.add_argument("--ardupilot-climb", default="altitude", choices=list(CLIMBS))
-    p.add_argument("--px4-method", default="attitude", choices=list(METHODS))
-    p.add_argument("--px4-stream-hz", type=float, default=10.0)
+    p.add_argument("--ardupilot-turn", default="roll", choices=list(TURNS),
+                   help="roll override (default, measured best) or GUIDED_CHANGE_HEADING")
+    p.add_argument("--ardupilot-climb", default="altitude", choices=list(CLIMBS),
+                   help="GUIDED_CHANGE_ALTITUDE target (default) or pitch override")
+    p.add_argument("--px4-method", default="attitude", choices=list(METHODS),
+                   help="attitude+thrust with own speed loop (default) or position+velocity")
+    p.add_argument("--px4-stream-hz", type=float, default=10.0,
+                   help="PX4 offboard setpoint rate between solves (default 10)")
     p.add_argument("--log", default=None, metavar="PATH",
                    help="per-tick JSON lines ('-' = stdout; default: none)")
     p.add_argument("--tlog", default=None, metavar="PATH", help="also write a MAVLink .tlog")
