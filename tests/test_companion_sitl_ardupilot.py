@@ -149,3 +149,37 @@ def test_solver_failure_and_missing_pair_fly_lvfg_alone(params, table):
         assert s.comp.counters.guidance_status.get("fallback_lvfg", 0) > 5
         assert s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE).result == mav.MAV_RESULT_ACCEPTED
         assert s.vehicle.p.g.roll_cd_t > s.t - 1.5  # the override is live in the autopilot
+
+
+def test_link_over_the_emulators_tcp_server(params):
+    """The same link over TCP (ArduPilot SITL's SERIAL0 convention), against the emulator."""
+    import time
+
+    from companion.clock import ExternalClock
+    from companion.mavlink_link import MavlinkLink, parse_connection
+    from tests import _companion_sitl as h
+
+    if h.World is None:
+        pytest.skip("the SITL emulator (sim.world) is not importable")
+    World, ORIGIN_SITL = h.World, h.ORIGIN_SITL
+    cfg = h.VehicleConfig(udp_port=-1, tcp_port=0, start="air", boot_delay_s=0.0)
+    with World([cfg], speedup=5.0) as w:
+        clock = ExternalClock(wall_timeout_s=1.0)
+        w.start()
+        with MavlinkLink(parse_connection(f"tcp:127.0.0.1:{w.vehicles[0].tcp_port}"),
+                         clock=clock, origin=ORIGIN_SITL, on_time=clock.set,
+                         use_telemetry_time=True) as link:
+            link.start()
+            end = time.monotonic() + 10
+            while link.state() is None and time.monotonic() < end:
+                time.sleep(0.05)
+            s = link.state()
+            assert s is not None and link.autopilot == "ardupilot" and s.mode == "GUIDED"
+            assert abs(s.z_m - 100.0) < 5.0 and 12.0 < s.airspeed_m_s < 30.0
+            link.command_int(mav.MAV_CMD_GUIDED_CHANGE_SPEED, mav.MAV_FRAME_GLOBAL,
+                             float(mav.SPEED_TYPE_AIRSPEED), 22.0)
+            end = time.monotonic() + 5
+            while link.ack(mav.MAV_CMD_GUIDED_CHANGE_SPEED) is None and time.monotonic() < end:
+                time.sleep(0.05)
+            assert link.ack(mav.MAV_CMD_GUIDED_CHANGE_SPEED).result == mav.MAV_RESULT_ACCEPTED
+        w.stop()
