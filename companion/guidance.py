@@ -75,14 +75,12 @@ class PairPlan:
         (from the last two points) and holding the first point before the start."""
         t = (np.asarray(times_s, dtype=float) - self.stamp_s) / self.ts_s
         a = self.xyz_m
-        if a.shape[0] == 1:
+        n = a.shape[0]
+        if n == 1:
             return np.repeat(a, t.size, axis=0)
-        idx = np.arange(a.shape[0], dtype=float)
-        out = np.stack([np.interp(t, idx, a[:, j]) for j in range(3)], axis=1)
-        past = t > idx[-1]
-        if np.any(past):
-            vel = a[-1] - a[-2]
-            out[past] = a[-1] + np.outer(t[past] - idx[-1], vel)
+        i0 = np.clip(np.floor(t).astype(np.intp), 0, n - 2)
+        f = np.maximum(t - i0, 0.0)  # > 1 past the end: the last segment extended
+        out: FloatArray = a[i0] + f[:, None] * (a[i0 + 1] - a[i0])
         return out
 
 

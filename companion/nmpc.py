@@ -274,13 +274,16 @@ class Nmpc:
         g: list[Any] = []
         res: list[Any] = []  # weighted residuals: cost = 1/2 |res|^2 + mu_c sum(s + s^2/2)
         gmax2 = uav.gamma_max_rad**2
+        cos_sep = math.cos(p.mission.desired_separation_rad)
         xs: list[Any] = [x]
         for k in range(n + 1):
             rk = x[IX : IY + 1] - cen[:, k]
             rpk = pair[0:2, k] - cen[:, k]
             nr2 = ca.dot(rk, rk)
             rt = (rd2 - nr2) / rd2
-            dt = pair_on * (ca.dot(rk, rpk) + ca.sqrt(nr2 + _EPS_D) * ca.norm_2(rpk)) / rd2
+            # Eq. (16), written for any desired separation Delta_d: |r||rp|(cos D - cos D_d),
+            # which is r.rp + |r||rp| for the paper's Delta_d = pi
+            dt = pair_on * (ca.dot(rk, rpk) - cos_sep * ca.sqrt(nr2 + _EPS_D) * ca.norm_2(rpk)) / rd2
             ht = (hgt[k] ** 2 - x[IZ] ** 2) / hgt[k] ** 2
             if k < n:
                 u = U[:, k]

@@ -236,3 +236,22 @@ def test_bad_construction_is_rejected(params) -> None:
         NoFlyZone(0.0, 0.0, -3.0)
     with pytest.raises(GuidanceError):
         PairPlan(0.0, 0.5, np.zeros((3, 2)))
+
+
+def test_pair_plan_positions_interpolate_extrapolate_and_hold() -> None:
+    pp = PairPlan(10.0, 0.5, np.array([[0.0, 0.0, 50.0], [10.0, 0.0, 50.0], [20.0, 5.0, 52.0]]))
+    got = pp.positions_at(np.array([9.0, 10.0, 10.25, 11.0, 11.5]))
+    np.testing.assert_allclose(got, [[0, 0, 50], [0, 0, 50], [5, 0, 50], [20, 5, 52], [30, 10, 54]])
+    one = PairPlan(0.0, 0.5, np.array([[1.0, 2.0, 3.0]]))
+    np.testing.assert_allclose(one.positions_at(np.array([0.0, 7.0])), [[1, 2, 3], [1, 2, 3]])
+
+
+def test_desired_separation_comes_from_params(params) -> None:
+    p = dataclasses.replace(params, mission=dataclasses.replace(params.mission, desired_separation_rad=math.pi / 2))
+    x0 = initial_states(np.zeros(2), 60.0, p.orbit.r_d_m, p.uav.v0_m_s, (0.0, math.radians(150.0)))
+    res = run_closed_loop([Nmpc(p, backend="interpreted"), Nmpc(p, backend="interpreted")], straight_route(0.0, 30.0),
+                          SyntheticOrbitSource(60.0), p, x0=x0)
+    ph = np.arctan2(res.states[:, :, 1], res.states[:, :, 0])
+    delta = np.degrees(np.abs((ph[0] - ph[1] + math.pi) % (2 * math.pi) - math.pi))
+    assert delta[0] == pytest.approx(150.0, abs=1.0)
+    assert np.abs(delta[-10:] - 90.0).max() < 15.0
