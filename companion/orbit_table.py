@@ -555,6 +555,9 @@ def _check_header(path: Path, h: dict[str, Any], head_end: int) -> tuple[int, in
     crcs = _need(h, "tile_crc32", list, w)
     if len(crcs) != ntx * nty:
         raise TableError(f"{w}: {len(crcs)} tile checksums for {ntx * nty} tiles")
+    if not all(isinstance(c, list) and len(c) == 2 and all(
+            isinstance(x, int) and not isinstance(x, bool) for x in c) for c in crcs):
+        raise TableError(f"{w}: tile_crc32 entries must be [records crc, mask crc] integers")
     rec_off = head_end + (-head_end % _ALIGN)
     mask_off = rec_off + n_rec * 16
     return rec_off, mask_off, mask_off + n_rec
