@@ -60,6 +60,9 @@ SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
 # OFFBOARD back inside it gets a stream PX4 just accepted as live but that has stopped, and
 # PX4 fails safe to RTL 1.1 s later (seen in SITL with a 2 s quiet period).
 RELEASE_QUIET_S = 0.0
+# the companion's own HEARTBEAT system_status (MAV_STATE_*) for each state
+MAV_STATE = {State.STARTING: 3, State.WAITING: 3, State.ENGAGED: 4, State.DEGRADED: 4,
+             State.HOLDING: 4, State.HANDED_BACK: 3, State.RELEASED: 3, State.LINK_LOST: 5}
 
 
 AdapterFactory = Callable[[str], Adapter]
@@ -221,6 +224,7 @@ class Companion:
             pair_ok=pair is not None or not self.expect_pair,
         )
         d = self.supervisor.step(obs)
+        self.link.system_status = MAV_STATE[d.state]
         if d.state == State.RELEASED and (self.last_decision is None
                                           or self.last_decision.state != State.RELEASED):
             self._released_s = t0

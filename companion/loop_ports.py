@@ -18,6 +18,8 @@ from companion.datatypes import Orbit, OrbitLookup, VehicleState
 class VehicleLink(Protocol):
     """What the loop needs of :class:`companion.mavlink_link.MavlinkLink`."""
 
+    system_status: int  # MAV_STATE_* in the companion's own heartbeat
+
     @property
     def autopilot(self) -> str: ...
 

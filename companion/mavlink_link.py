@@ -169,6 +169,7 @@ class MavlinkLink:
         self.reconnects = 0
         self.open_errors = 0
         self._streams_requested = False
+        self.system_status = int(mav.MAV_STATE_STANDBY)  # the loop sets it from its state
 
     # --- lifetime -------------------------------------------------------------------------
     def __enter__(self) -> MavlinkLink:
@@ -354,7 +355,7 @@ class MavlinkLink:
     def send_heartbeat(self) -> bool:
         self._last_hb_sent_s = self.silence_clock.now()
         return self.send(self._mav().heartbeat_encode(
-            mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE
+            mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, self.system_status
         ))
 
     def command_int(self, command: int, frame: int, p1: float = 0.0, p2: float = 0.0,

@@ -38,6 +38,7 @@ class FakeLink(RecordingPort):
         self.texts: list[str] = []
         self.values: dict[str, float] = {}
         self.counters: dict[str, int] = {}
+        self.system_status = 0
 
     def silent(self):
         return self.is_silent
@@ -150,6 +151,7 @@ def test_engages_in_guided_and_commands_through_the_adapter(rig):
     assert bus.statuses[-1].state == "engaged"
     assert any("engaged" in t for t in link.texts)
     assert {"orb_err", "in_area", "solve_ms"} <= set(link.values)
+    assert link.system_status == mav.MAV_STATE_ACTIVE
     lines = [json.loads(x) for x in log.getvalue().splitlines()]
     assert lines[-1]["state"] == "engaged" and "cmd" in lines[-1] and lines[-1]["sent"]
     assert len(lines[-1]["plan"]) == 7 and lines[-1]["convoy"] == [0.0, 0.0]
@@ -310,6 +312,7 @@ def test_mavlink_silence_stops_commanding_and_recovers(rig):
     feed(bus, clock)
     d = tick(comp, clock)
     assert d.state == State.LINK_LOST and link.calls == [] and comp.stream() == []
+    assert link.system_status == mav.MAV_STATE_CRITICAL
     link.is_silent = False
     feed(bus, clock)
     assert tick(comp, clock).state == State.ENGAGED
