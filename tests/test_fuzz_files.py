@@ -102,7 +102,7 @@ def table_bytes(tmp_path_factory) -> bytes:
 
 
 def _split(raw: bytes) -> tuple[bytes, dict[str, Any], bytes]:
-    magic, version, hlen = struct.unpack_from("<8sII", raw)
+    _, _, hlen = struct.unpack_from("<8sII", raw)
     header = json.loads(raw[16:16 + hlen])
     head_end = 16 + hlen + 32
     return raw[:16], header, raw[head_end + (-head_end % 4096):]
@@ -187,5 +187,5 @@ def test_tile_crcs_of_the_wrong_shape_with_a_damaged_data_region(table_bytes, tm
     header["data_sha256"] = "0" * 64
     f = tmp_path / "crc.crtbl"
     f.write_bytes(_join(header, rest))
-    with pytest.raises(TableError, match="crc|checksum|tile"):
+    with pytest.raises(TableError, match=r"tile_crc32 entries"):
         OrbitTable.load(f)
