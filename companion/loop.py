@@ -60,6 +60,7 @@ SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
 # OFFBOARD back inside it gets a stream PX4 just accepted as live but that has stopped, and
 # PX4 fails safe to RTL 1.1 s later (seen in SITL with a 2 s quiet period).
 RELEASE_QUIET_S = 0.0
+STATUSTEXT_MIN_S = 2.0
 # the companion's own HEARTBEAT system_status (MAV_STATE_*) for each state
 MAV_STATE = {State.STARTING: 3, State.WAITING: 3, State.ENGAGED: 4, State.DEGRADED: 4,
              State.HOLDING: 4, State.HANDED_BACK: 3, State.RELEASED: 3, State.LINK_LOST: 5}
@@ -336,9 +337,15 @@ class Companion:
         now = self.clock.now()
         prev = self.last_decision
         if d.changed and not self.link.silent():
-            state_changed = prev is None or prev.state != d.state
+            # every change of state is said at once, except engaged <-> degraded (a solver
+            # fallback that comes and goes) which, like a change of reasons, is said at most
+            # every STATUSTEXT_MIN_S so the GCS link is not flooded
+            flapping = prev is not None and {prev.state, d.state} <= {State.ENGAGED,
+                                                                     State.DEGRADED}
+            state_changed = (prev is None or prev.state != d.state) and not flapping
             text = f"relay {self.uav_id}: {d.text}"
-            if state_changed or (text != self._last_text[0] and now - self._last_text[1] >= 1.0):
+            if state_changed or (text != self._last_text[0]
+                                 and now - self._last_text[1] >= STATUSTEXT_MIN_S):
                 sev = SEVERITY_INFO if d.state == State.ENGAGED else SEVERITY_WARNING
                 self.link.statustext(sev, text)
                 self._last_text = (text, now)

@@ -460,3 +460,20 @@ def test_decoder_ignores_everything_before_the_autopilot_heartbeat():
     for msg in rx.parse_buffer(buf):
         assert dec.handle(msg) == "dropped"
     assert dec.counters == {"before_heartbeat": 1}
+
+
+def test_statustext_on_every_state_change_but_not_flooded_by_flapping(rig, params):
+    comp, clock, link, bus, _ = rig
+    feed(bus, clock)
+    tick(comp, clock)
+    assert link.texts[-1].endswith("engaged")
+    n = len(link.texts)
+    for k in range(8):  # the pair's plan comes and goes every tick: engaged <-> degraded
+        feed(bus, clock, pair=(k % 2 == 1))
+        if k % 2 == 0:
+            bus.plan = None
+        tick(comp, clock)
+    assert 1 <= len(link.texts) - n <= 3  # 4 s of flapping: at most one text per 2 s
+    link.vs = replace(link.vs, mode="FBWA")
+    tick(comp, clock)
+    assert "released" in link.texts[-1]  # a real change is said at once
