@@ -20,12 +20,7 @@ every case is counted in :attr:`Nmpc.counters`.
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -81,46 +76,9 @@ CODEGEN_MAX_HORIZON = 12
 
 def jit_available() -> bool:
     """True if a C compiler is on PATH for generated solver code (the board may have none)."""
-    return _compiler() is not None
+    from companion.nmpc_codegen import compiler
 
-
-def _compiler() -> str | None:
-    return shutil.which("gcc") or shutil.which("cc")
-
-
-def default_cache_dir() -> Path:
-    """Where compiled solvers are kept: ``$CONVOY_RELAY_CACHE/nmpc`` or ``~/.cache/...``."""
-    base = os.environ.get("CONVOY_RELAY_CACHE") or os.path.join(
-        os.path.expanduser("~"), ".cache", "convoy-relay"
-    )
-    return Path(base) / "nmpc"
-
-
-def compile_function(fn: ca.Function, cache_dir: Path) -> ca.Function:
-    """C code of ``fn`` compiled with gcc -O2 into ``cache_dir`` (keyed by the code's hash,
-    so the same problem is compiled once per machine) and loaded back. Raises RuntimeError
-    with the compiler's message if that fails."""
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler on PATH")
-    cdir = Path(ca.__file__).resolve().parent
-    with tempfile.TemporaryDirectory() as tmp:
-        gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-        gen.add(fn)
-        gen.generate(tmp + os.sep)
-        src = Path(tmp, f"{fn.name()}.c").read_bytes()
-        key = hashlib.sha256(src + str(ca.CasadiMeta.version()).encode()).hexdigest()[:16]
-        so = cache_dir / f"{fn.name()}_{key}.so"
-        if not so.is_file():
-            cache_dir.mkdir(parents=True, exist_ok=True)
-            part = so.with_suffix(f".{os.getpid()}.part")
-            cmd = [cc, "-O2", "-fPIC", "-shared", str(Path(tmp, f"{fn.name()}.c")),
-                   f"-I{cdir / 'include'}", f"-L{cdir}", "-l:libdaqpstat.a", "-lm", "-o", str(part)]
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
-            if res.returncode != 0:
-                raise RuntimeError(f"compiling the NMPC failed: {res.stderr.strip()[-400:]}")
-            part.replace(so)
-    return ca.external(fn.name(), str(so))
+    return compiler() is not None
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,10 +191,12 @@ class Nmpc:
                     "minutes to compile; interpreted"
                 )
             else:
+                from companion.nmpc_codegen import CodegenError, compile_function, default_cache_dir
+
                 try:
                     self._fn = compile_function(self._fn, cache_dir or default_cache_dir())
                     self.backend = "codegen"
-                except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+                except CodegenError as exc:
                     if backend == "codegen":
                         raise
                     self.backend_note = f"code generation unavailable ({exc}): interpreted"

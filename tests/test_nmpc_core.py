@@ -255,3 +255,27 @@ def test_desired_separation_comes_from_params(params) -> None:
     delta = np.degrees(np.abs((ph[0] - ph[1] + math.pi) % (2 * math.pi) - math.pi))
     assert delta[0] == pytest.approx(150.0, abs=1.0)
     assert np.abs(delta[-10:] - 90.0).max() < 15.0
+
+
+def test_no_compiler_falls_back_to_the_interpreter(params, monkeypatch) -> None:
+    import companion.nmpc_codegen as cg
+
+    monkeypatch.setattr(cg, "compiler", lambda: None)
+    m = Nmpc(params)
+    assert m.backend == "interpreted" and "no C compiler" in m.backend_note
+    with pytest.raises(cg.CodegenError, match="no C compiler"):
+        Nmpc(params, backend="codegen")
+
+
+def test_unwritable_cache_falls_back_to_the_interpreter(params, tmp_path) -> None:
+    blocker = tmp_path / "cache"
+    blocker.write_text("a file where the cache folder should be")
+    m = Nmpc(params, cache_dir=blocker / "nmpc")
+    assert m.backend == "interpreted" and "code generation unavailable" in m.backend_note
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    assert m.step(_inp(params, x)).status is GuidanceStatus.OK
+
+
+def test_long_horizon_auto_stays_interpreted(params) -> None:
+    m = Nmpc(params, horizon=13)
+    assert m.backend == "interpreted" and "N = 13" in m.backend_note
