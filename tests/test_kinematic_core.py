@@ -224,3 +224,18 @@ def test_run_case_scores_against_exact_orbits_when_flying_by_another_source(para
         run_case("case7", "lvfg", params, umap=umap)
     with pytest.raises(ValueError, match="guidance"):
         run_case("case3", "pid", params, umap=umap, truth=truth)
+
+
+def test_relay_sim_table_nmpc_beats_lvfg_on_exact_orbits(tmp_path) -> None:
+    p = _cli("table", "--orbits", "exact", "--no-plots", "--json", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    rows = json.loads(p.stdout)["rows"]
+    assert set(rows) == {f"case{i}/{g}" for i in (1, 2, 3) for g in ("lvfg", "nmpc")} | {"case1-nfz/nmpc"}
+    for i in (1, 2, 3):
+        n, lv = rows[f"case{i}/nmpc"], rows[f"case{i}/lvfg"]
+        assert n["orbit_distance_m"] < lv["orbit_distance_m"]
+        assert n["height_m"] < lv["height_m"]
+        assert sum(n["out_of_comm"][:2]) < sum(lv["out_of_comm"][:2])
+        assert n["out_of_comm"][2] == 0
+    assert rows["case1-nfz/nmpc"]["no_fly_min_clearance_m"] > 0
+    assert (tmp_path / "table2.json").is_file()

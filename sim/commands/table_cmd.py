@@ -13,8 +13,8 @@ from sim.commands.run_cmd import DEFAULT_TABLE, resolve_orbits
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("results/table2"),
-                   help="folder for plots and table2.json (default results/table2)")
+    p.add_argument("--out", type=Path, default=Path("build/results/table2"),
+                   help="folder for plots and table2.json (default build/results/table2)")
     p.add_argument("--orbits", choices=("auto", "exact", "table"), default="auto",
                    help=f"orbits flown: auto = table if {DEFAULT_TABLE} exists, else exact")
     p.add_argument("--table", type=Path, default=DEFAULT_TABLE, help="orbit table file")
