@@ -124,12 +124,13 @@ def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int) -> Any:
 
 
 def _at_bound(kernel: Any) -> bool:
-    """Signal variance or length scale on a bound, or the noise on its upper bound (log
-    space; theta = [log C, log l, log noise]). Noise at its floor is fine: exact data."""
+    """A suspicious optimum (log space; theta = [log C, log l, log noise]): signal variance
+    on a bound, length scale on its lower bound, or noise on its upper bound. A length scale
+    on its upper bound is a flat field, and noise at its floor is exact data: both fine."""
     theta, b = kernel.theta, kernel.bounds
     near_lo = np.abs(theta - b[:, 0]) < 0.01
     near_hi = np.abs(theta - b[:, 1]) < 0.01
-    return bool(near_lo[:2].any() or near_hi.any())
+    return bool(near_lo[0] or near_hi[0] or near_lo[1] or near_hi[2])
 
 
 def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
