@@ -147,7 +147,10 @@ def test_solver_failure_and_missing_pair_fly_lvfg_alone(params, table):
         assert s.wait(lambda: s.comp.counters.commands > n + 5, 5)  # still flying: LVFG
         assert s.comp.counters.guidance_errors > 5
         assert s.comp.counters.guidance_status.get("fallback_lvfg", 0) > 5
-        assert s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE).result == mav.MAV_RESULT_ACCEPTED
+        acks = []  # (each new command clears its last ACK: collect a few)
+        s.wait(lambda: bool(a := s.link.ack(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE))
+               and acks.append(a.result) is None and len(acks) >= 3, 5)
+        assert acks and set(acks) == {mav.MAV_RESULT_ACCEPTED}
         assert s.vehicle.p.g.roll_cd_t > s.t - 1.5  # the override is live in the autopilot
 
 
