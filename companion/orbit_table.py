@@ -39,6 +39,7 @@ import mmap
 import os
 import struct
 import zlib
+from array import array
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -468,7 +469,8 @@ class OrbitTable:
                 out += (x + dx, y + dy, h + s * k, s)
             else:
                 out += _NAN4
-        a = np.array(out, dtype=np.float64).reshape(-1, 4)
+        # array('d') + frombuffer: cheaper than np.array(list) for a few dozen floats
+        a = np.frombuffer(array("d", out), dtype=np.float64).reshape(-1, 4)
         std = a[:, 3]
         valid: BoolArray = std == std  # std is NaN exactly where invalid
         return OrbitLookup(a[:, :2], a[:, 2], std, valid)
