@@ -45,6 +45,7 @@ PAPER_TABLE2: dict[str, dict[str, tuple[Any, Any]]] = {
     "out_of_comm": {"case1": ((28, 27, 5), (1, 1, 0)), "case2": ((26, 14, 9), (2, 3, 0)),
                     "case3": ((14, 16, 1), (2, 2, 0))},
 }
+PAPER_DURATION_S = {"case1": 70.0, "case2": 45.0, "case3": 40.0}
 METRIC_LABELS = {
     "orbit_distance_m": "orbit distance abs(abs(r) - r_d) (m)",
     "height_m": "height (m)",
@@ -139,6 +140,50 @@ def table2(result: SimResult, run: MissionRun, umap: Any) -> dict[str, Any]:
     return out
 
 
+def _xyz(row: Sequence[float]) -> tuple[float, float, float]:
+    return (float(row[0]), float(row[1]), float(row[2]))
+
+
+def chain_figures(run: MissionRun, umap: Any) -> dict[str, Any] | None:
+    """How often the whole chain GCS - (relay UAV) - following UAV - convoy was connected, on
+    the world's ground truth (exact LOS + range for every link), with and without the relay
+    UAV. None when the mission flew no relay UAV."""
+    from gcs_bridge.monitor.state import exact_link
+    from sim.mission import RELAY
+
+    s = run.truth.samples
+    relay = s.uav.get(RELAY[1])
+    if not relay or not s.t_s:
+        return None
+    link = exact_link(umap, run.params.feasible.r_com_max_m)
+    gx, gy, gz = (float(v) for v in run.config.gcs_xyz)
+    gcs = (gx, gy, gz)
+    h_ant = run.params.feasible.convoy_antenna_height_m
+    with_relay = without = 0
+    for k, (cx, cy) in enumerate(s.convoy_xy_m):
+        nodes: dict[str, tuple[float, float, float]] = {
+            "gcs": gcs, "convoy": (cx, cy, h_ant), "relay": _xyz(relay[k])}
+        for name, sid in FOLLOWERS:
+            nodes[name] = _xyz(s.uav[sid][k])
+        for use_relay in (True, False):
+            names = [n for n in nodes if use_relay or n != "relay"]
+            seen, todo = {"gcs"}, ["gcs"]
+            while todo:
+                a = todo.pop()
+                for b in names:
+                    if b not in seen and link(nodes[a], nodes[b]):
+                        seen.add(b)
+                        todo.append(b)
+            if "convoy" in seen:
+                if use_relay:
+                    with_relay += 1
+                else:
+                    without += 1
+    n = len(s.t_s)
+    return {"samples": n, "connected_with_relay": with_relay / n,
+            "connected_without_relay": without / n, "gcs_xyz": list(gcs)}
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, list | tuple):
         return f"{v[0]}/{v[1]} ({v[2]})"
@@ -166,6 +211,11 @@ def markdown(doc: dict[str, Any]) -> str:
         "|---|---|---|",
     ]
     paper_ok = case in PAPER_TABLE2["height_m"]
+    if paper_ok and doc["run"]["duration_s"] < PAPER_DURATION_S[case] - 1.0:
+        lines.insert(-2, f"- shortened run: the paper's column is for the whole {case} "
+                         f"({PAPER_DURATION_S[case]:.0f} s); efforts and counts are not "
+                         "comparable")
+        lines.insert(-2, "")
     for key, label in METRIC_LABELS.items():
         if key not in doc["metrics"]:
             continue
@@ -189,6 +239,12 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"(height) on average; against the table's orbits the errors are "
                      f"{tve['orbit_distance_vs_table_m']:.2f} m (orbit distance) and "
                      f"{tve['height_vs_table_m']:.2f} m (height)")
+    ch = doc["metrics"].get("chain")
+    if ch:
+        lines.append(f"- whole chain GCS - UAV - convoy connected (ground truth, exact LOS + "
+                     f"range on every link): {100 * ch['connected_with_relay']:.0f} % of "
+                     f"samples with the relay UAV, {100 * ch['connected_without_relay']:.0f} % "
+                     f"without it (GCS at {tuple(round(v) for v in ch['gcs_xyz'])})")
     for note in doc.get("notes", []):
         lines.append(f"- note: {note}")
     lines += ["", "## Files", ""]
@@ -212,6 +268,7 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         d = np.hypot(*(lk.centre_xy_m - result.orbit_centre_xy_m).T)
         dh = np.abs(lk.height_m - result.orbit_height_m)
     metrics = table2(result, run, umap)
+    metrics["chain"] = chain_figures(run, umap)
     ok = np.isfinite(d) & np.isfinite(dh)
     # diagnosis: how far the flown orbits (the table's) are from the exact ones, and the
     # errors against the orbits the companions were actually told to fly

@@ -243,6 +243,9 @@ def test_markdown_puts_the_paper_beside_the_run() -> None:
     md = markdown(doc)
     assert "| orbit distance abs(abs(r) - r_d) (m) | 3.25 | 5.11 |" in md
     assert "| out of comm., UAV1/UAV2 (both) | 1/2 (0) | 1/1 (0) |" in md
+    assert "shortened run" not in md
+    doc["run"]["duration_s"] = 20.0
+    assert "shortened run: the paper's column is for the whole case1 (70 s)" in markdown(doc)
     side = table2_side_by_side({("case1", "nmpc"): doc["metrics"]})
     assert "3.25 (5.11)" in side and "- (10.51)" in side
 

@@ -124,6 +124,8 @@ def test_mission_ardupilot(mission_inputs: tuple[str, Path], tmp_path: Path) -> 
                 "u_chi_effort_rad", "u_gamma_effort_rad"):
         assert math.isfinite(m[key]), key
     assert m["u_chi_effort_rad"] > 0.0  # the companions' commands made it into the figures
+    ch = m["chain"]  # the relay UAV flew: the whole-chain figure is on ground truth
+    assert ch["samples"] == m["samples"] and 0.0 <= ch["connected_without_relay"] <= 1.0
     saved = json.loads((tmp_path / "ardupilot" / "metrics.json").read_text())
     assert saved["metrics"]["samples"] == m["samples"]
     assert "| orbit distance" in (tmp_path / "ardupilot" / "report.md").read_text()
