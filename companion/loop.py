@@ -256,7 +256,11 @@ class Companion:
                 or (d.state == State.RELEASED and t0 - self._released_s >= RELEASE_QUIET_S)):
             # PX4 only (ArduPlane sends nothing): the setpoint stream OFFBOARD needs, which
             # PX4 ignores outside OFFBOARD (a position setpoint where the vehicle is)
-            sent += adapter.prime(state, t0)
+            try:
+                sent += adapter.prime(state, t0)
+            except CommandRefused as exc:  # a non-finite or absurd state: nothing sent
+                self.counters.refused += 1
+                log.warning("prime refused: %s", exc)
         self.last_output = out
         self.last_sent = sent
         self._report(d, state, out, lookup, now_valid)

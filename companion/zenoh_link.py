@@ -172,10 +172,20 @@ class ZenohLink:
             return self._pair_plan
 
     def publish_plan(self, msg: m.PlanMsg) -> bool:
-        return self._put(self._pub_plan, m.encode_plan(msg), "publish_plan")
+        try:
+            payload = m.encode_plan(msg)
+        except ValueError as exc:  # a non-finite value: never sent, counted (never raised)
+            self.count("publish_plan_invalid", str(exc))
+            return False
+        return self._put(self._pub_plan, payload, "publish_plan")
 
     def publish_status(self, msg: m.StatusMsg) -> bool:
-        return self._put(self._pub_status, m.encode_status(msg), "publish_status")
+        try:
+            payload = m.encode_status(msg)
+        except ValueError as exc:
+            self.count("publish_status_invalid", str(exc))
+            return False
+        return self._put(self._pub_status, payload, "publish_status")
 
     def _put(self, pub: Any, payload: bytes, what: str) -> bool:
         if pub is None:

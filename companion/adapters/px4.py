@@ -118,7 +118,12 @@ class Px4Adapter:
         if now_s - self._last_stream_s < 0.95 * self.stream_period_s:
             return []
         self._last_stream_s = now_s
-        return [self._send_position(self._prime_pos, (0.0, 0.0, 0.0), TYPE_MASK_POS_ONLY, [])]
+        try:
+            return [self._send_position(self._prime_pos, (0.0, 0.0, 0.0), TYPE_MASK_POS_ONLY, [])]
+        except CommandRefused:
+            self._prime_pos = None  # never latch a bad position: the next state is tried
+            self.refused += 1
+            raise
 
     def command(self, cmd: GuidanceCommand, state: VehicleState, now_s: float,
                 plan_xyz_t: tuple[tuple[float, float, float, float], ...] = ()) -> list[Sent]:
