@@ -56,7 +56,10 @@ class Fidelity:
     table: list[list[Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"n_positions": self.n_positions, **self.figures}
+        """Figures for JSON (NaN, e.g. nothing compared, becomes None)."""
+        clean = {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                 for k, v in self.figures.items()}
+        return {"n_positions": self.n_positions, **clean}
 
 
 def _stats(err: FloatArray) -> tuple[float, float, float]:
@@ -85,11 +88,17 @@ def held_out_positions(umap: Any, bounds: tuple[float, float, float, float], n: 
 
 
 def check_table(table: OrbitTable, umap: Any, params: Params, n: int = 1000, seed: int = 7,
-                workers: int = 2, circle_points: int = 72) -> Fidelity:
-    """Fidelity of ``table`` on ``n`` held-out positions (see the module docstring)."""
+                workers: int = 2, circle_points: int = 72,
+                positions: FloatArray | None = None) -> Fidelity:
+    """Fidelity of ``table`` on ``n`` held-out positions (see the module docstring), or on
+    the given convoy ``positions`` (N, 2), e.g. samples along a route."""
     from gcs_bridge.orbit import desired_orbits
 
-    q = held_out_positions(umap, table.bounds_m, n, seed)
+    if positions is not None:
+        q = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        n = len(q)
+    else:
+        q = held_out_positions(umap, table.bounds_m, n, seed)
     ex = desired_orbits(umap, q, params, workers=workers)
     look = table.lookup(q)
     rec, _, _ = table.lookup_raw(q)
@@ -122,7 +131,7 @@ def check_table(table: OrbitTable, umap: Any, params: Params, n: int = 1000, see
         "height_inflate_std": table.height_inflate_std,
     }
     rows = [
-        ["held-out positions", n, ""],
+        ["positions checked", n, ""],
         ["compared (both have an orbit)", fig["n_compared"], ""],
         ["height RMSE (GP mean)", round(h_rmse, 2), "m"],
         ["height p95 |error|", round(h_p95, 2), "m"],

@@ -115,3 +115,19 @@ def test_board_side_imports_no_gp_trainer():
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_check_along_a_route(real_table, capsys, tmp_path):
+    route = tmp_path / "r.csv"
+    route.write_text("t_s,x_m,y_m\n0,405,300\n10,480,300\n")  # through the table's area
+    capsys.readouterr()
+    assert gcs_main(["tables", "check", str(real_table), "--route", str(route),
+                     "--route-step-s", "0.5", "--json", "--workers", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["route"] == str(route) and out["n_positions"] == 21
+    # built-in route mostly outside this small table: nothing made up, JSON stays valid
+    assert gcs_main(["tables", "check", str(real_table), "--route", "case2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_table_valid"] <= out["n_positions"]
+    assert gcs_main(["tables", "check", str(real_table), "--route", "nosuchroute"]) == 2
+    assert "no built-in route" in capsys.readouterr().err

@@ -65,6 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--map", default=None, help="map GeoJSON the table was built for (default: embedded)")
     c.add_argument("--params", default=None, help="TOML parameters the table was built with")
     c.add_argument("--n", type=_positive_int, default=1000, help="held-out positions (default 1000)")
+    c.add_argument("--route", default=None, metavar="NAME|FILE",
+                   help="check along a convoy route instead (built-in name like case1, or a "
+                        "route file), sampled every --route-step-s")
+    c.add_argument("--route-step-s", type=float, default=0.25,
+                   help="route sampling step in seconds (default 0.25)")
     c.add_argument("--seed", type=int, default=7, help="random seed of the held-out positions")
     c.add_argument("--workers", type=_positive_int, default=2, help="threads for the exact orbits")
     c.add_argument("--inflate", type=float, default=None, metavar="K",
@@ -86,6 +91,7 @@ def _load_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
 def run(args: argparse.Namespace) -> int:
     from companion.orbit_table import TableError
     from companion.params import ParamsError
+    from gcs_bridge.routes import RouteError
     from gcs_bridge.tables import TablesError
     from gcs_bridge.urban.loader import MapError
 
@@ -93,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         if args.tables_command == "build":
             return _build(args)
         return _check(args)
-    except (TableError, TablesError, ParamsError, MapError, OSError) as exc:
+    except (TableError, TablesError, ParamsError, MapError, RouteError, OSError) as exc:
         print(f"relay-gcs tables {args.tables_command}: {exc}", file=sys.stderr)
         return 2
 
@@ -130,11 +136,23 @@ def _check(args: argparse.Namespace) -> int:
     if args.inflate is not None and not (math.isfinite(args.inflate) and args.inflate >= 0):
         print("relay-gcs tables check: --inflate must be >= 0", file=sys.stderr)
         return 2
+    positions = None
+    if args.route:
+        from gcs_bridge.routes import builtin_route, load_route
+
+        if not (math.isfinite(args.route_step_s) and args.route_step_s > 0):
+            print("relay-gcs tables check: --route-step-s must be > 0", file=sys.stderr)
+            return 2
+        is_file = Path(args.route).suffix.lower() in (".csv", ".geojson", ".json")
+        route = load_route(args.route) if is_file else builtin_route(args.route)
+        positions = route.sample(args.route_step_s)[:, 1:]
     with OrbitTable.load(args.table, umap.map_hash, want_params,
                          height_inflate_std=args.inflate) as table:
-        fid = check_table(table, umap, params, n=args.n, seed=args.seed, workers=args.workers)
+        fid = check_table(table, umap, params, n=args.n, seed=args.seed, workers=args.workers,
+                          positions=positions)
     if args.json:
-        print(json.dumps({"table": str(args.table), **fid.as_dict()}, indent=2))
+        out = {"table": str(args.table), "route": args.route, **fid.as_dict()}
+        print(json.dumps(out, indent=2, allow_nan=False))
     else:
         w = max(len(str(r[0])) for r in fid.table)
         for name, value, unit in fid.table:
