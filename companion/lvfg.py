@@ -62,9 +62,10 @@ class LvfgGains:
     k_phase: float = 0.5  # phase error (rad) -> relative speed change
     k_h_1_s: float = 0.25  # height error -> climb rate
     k_gamma_1_s: float = 1.5  # path-angle error -> path-angle rate
+    max_centre_speed_m_s: float = 10.0  # orbit-centre motion fed forward at most this fast
 
     def __post_init__(self) -> None:
-        for name in ("k_chi_1_s", "k_phase", "k_h_1_s", "k_gamma_1_s"):
+        for name in ("k_chi_1_s", "k_phase", "k_h_1_s", "k_gamma_1_s", "max_centre_speed_m_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"LVFG gain {name} must be finite and >= 0, got {v}")
@@ -178,6 +179,9 @@ class Lvfg:
                 pair_xy = inp.pair.positions_at(times)[:, 0:2]
             for k in range(n):
                 vel = (cen[k + 1] - cen[k]) / ts
+                sp = float(np.hypot(vel[0], vel[1]))
+                if sp > self._g.max_centre_speed_m_s:  # an orbit jump, not motion
+                    vel = vel * (self._g.max_centre_speed_m_s / sp)
                 pk = None if pair_xy is None else pair_xy[k]
                 controls[k] = self.control(states[k], cen[k], vel, float(hgt[k]), inp.radius_m, pk)
                 states[k + 1] = discrete_step(states[k], controls[k], uav, ts, "lag_simpson")
