@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 mav = mavutil.mavlink
 HOME = (51.9075, 4.4455, 0.0)  # the emulator's default home = the local frame's origin here
 SPEEDUP = 4.0
-TICKS = 260  # 130 s of simulator time
+TICKS = 320  # 160 s of simulator time (the pair needs ~100 s to settle its phase)
 GUIDANCE = os.environ.get("CONVOY_RELAY_IT_GUIDANCE", "nmpc")  # or lvfg, to compare
 EXTRA = os.environ.get("CONVOY_RELAY_IT_ARGS", "").split()
 
