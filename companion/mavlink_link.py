@@ -32,6 +32,7 @@ from companion.clock import Clock
 from companion.datatypes import VehicleState
 from companion.frames import GeoOrigin
 from companion.mavlink_telemetry import ARDUPILOT, PX4, TelemetryDecoder
+from companion.signing import SigningConfig, enable_signing, signing_counters
 
 log = logging.getLogger("companion.mavlink")
 mav = mavutil.mavlink
@@ -143,8 +144,10 @@ class MavlinkLink:
         tlog_path: str | Path | None = None,
         on_time: Callable[[float], None] | None = None,
         use_telemetry_time: bool = False,
+        signing: SigningConfig | None = None,
     ) -> None:
         self.spec = spec
+        self.signing = signing  # MAVLink2 signing (companion.signing); None: off
         self.clock = clock
         self.silence_clock: Clock = silence_clock if silence_clock is not None else _Wall()
         self.timeout_s = timeout_s
@@ -194,6 +197,8 @@ class MavlinkLink:
             if self.spec.kind == "tcp":
                 kwargs["retries"] = 0
             self._conn = mavutil.mavlink_connection(self.spec.pymavlink_device(), **kwargs)
+            if self.signing is not None:
+                enable_signing(self._conn, self.signing)
             self._streams_requested = False
             if self.tlog_path is not None and self._tlog is None:
                 self._tlog = self.tlog_path.open("ab")
@@ -311,7 +316,11 @@ class MavlinkLink:
 
     @property
     def counters(self) -> dict[str, int]:
-        return self.decoder.counters_copy()
+        out = self.decoder.counters_copy()
+        conn = self._conn
+        if self.signing is not None and conn is not None:
+            out.update(signing_counters(conn))
+        return out
 
     def state(self) -> VehicleState | None:
         """The latest complete, fresh vehicle state, or None."""
@@ -336,7 +345,7 @@ class MavlinkLink:
                 conn.mav.send(msg)
                 if self._tlog is not None:
                     self._write_tlog(msg.get_msgbuf())
-        except (OSError, ValueError, struct.error) as exc:
+        except (OSError, ValueError, OverflowError, struct.error) as exc:
             self.decoder.count("send_error", str(exc))
             return False
         return True

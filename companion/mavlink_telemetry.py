@@ -120,7 +120,8 @@ class TelemetryDecoder:
         """Decode one message; returns what it was ("heartbeat", "position", ..., "dropped")."""
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.count("bad_data", str(getattr(msg, "reason", "")))
+            reason = str(getattr(msg, "reason", ""))
+            self.count("bad_signature" if "signature" in reason else "bad_data", reason)
             return "dropped"
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if kind == "HEARTBEAT" and self.target_system is None and src_comp != 191:

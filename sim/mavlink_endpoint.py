@@ -57,15 +57,19 @@ class MavlinkEndpoint:
     """Sockets + MAVLink framing for one system id. Context manager."""
 
     def __init__(self, sysid: int, udp_port: int, tcp_port: int, compid: int = 1,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", signing_key: bytes | None = None) -> None:
         self.sysid = sysid
+        self.signing_key = signing_key  # MAVLink2 signing: sign all, refuse unsigned/bad
         self.mav = mav.MAVLink(_Writer(self), srcSystem=sysid, srcComponent=compid)
+        _sign(self.mav, signing_key)
         self._udp: socket.socket | None = None
         self._tcp: socket.socket | None = None
         self._clients: list[tuple[socket.socket, Any]] = []
         self._udp_peer: tuple[str, int] | None = None
         self._udp_parser = mav.MAVLink(None)
         self._udp_parser.robust_parsing = True
+        _sign(self._udp_parser, signing_key)
+        self.refused_signature = 0
         self.rx_count = 0
         self.bad_count = 0
         self._polls = 0
@@ -141,6 +145,8 @@ class MavlinkEndpoint:
             return []
         out = [m for m in msgs if m.get_type() != "BAD_DATA"]
         self.bad_count += len(msgs) - len(out)
+        self.refused_signature += sum(1 for m in msgs if m.get_type() == "BAD_DATA"
+                                      and "signature" in str(getattr(m, "reason", "")))
         return out
 
     def poll(self) -> list[Any]:
@@ -154,8 +160,10 @@ class MavlinkEndpoint:
                     break
                 except OSError:
                     break  # e.g. ICMP port unreachable from a client that went away
-                self._udp_peer = addr
-                out += self._parse(self._udp_parser, data)
+                got = self._parse(self._udp_parser, data)
+                if got or self.signing_key is None:  # with signing: only a signed sender
+                    self._udp_peer = addr                # may become the reply address
+                out += got
         self._polls += 1
         if self._tcp is not None:
             while self._polls % 6 == 0:  # new TCP clients are looked for at 10 Hz
@@ -167,6 +175,7 @@ class MavlinkEndpoint:
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 p = mav.MAVLink(None)
                 p.robust_parsing = True
+                _sign(p, self.signing_key)
                 self._clients.append((s, p))
             for c in list(self._clients):
                 while True:
@@ -395,6 +404,21 @@ class Telemetry:
         else:
             return False
         return True
+
+
+def _sign(m: Any, key: bytes | None) -> None:
+    """Sign outgoing and require signed incoming (as ArduPilot does once a key is set;
+    unsigned RADIO_STATUS is still accepted, as there)."""
+    if key is None:
+        return
+    from companion.signing import SigningConfig, allow_unsigned
+
+    cfg = SigningConfig(key)  # validates the length
+    m.signing.secret_key = cfg.key
+    m.signing.sign_outgoing = True
+    m.signing.allow_unsigned_callback = allow_unsigned(True)
+    m.signing.link_id = 0
+    m.signing.timestamp = max(0, int((time.time() - 1420070400) * 1e5))
 
 
 def _pname(pid: Any) -> str:

@@ -76,6 +76,7 @@ class World:
         zenoh_options: Any = None,
         mission: str = "demo",
         epoch_unix_s: float | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         if not vehicles:
             raise ValueError("a world needs at least one vehicle")
@@ -100,7 +101,8 @@ class World:
         try:
             for cfg in vehicles:
                 v = Vehicle(cfg, make_personality(cfg.personality))
-                ep = MavlinkEndpoint(cfg.system_id, cfg.port_udp(), cfg.port_tcp())
+                ep = MavlinkEndpoint(cfg.system_id, cfg.port_udp(), cfg.port_tcp(),
+                                     signing_key=signing_key)
                 self.vehicles.append(SimVehicle(v, ep, Telemetry(v, ep, epoch)))
             if zenoh_options is not None:
                 from companion.zenoh_session import open_session

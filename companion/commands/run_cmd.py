@@ -32,6 +32,7 @@ from companion.lvfg import Lvfg
 from companion.mavlink_link import LinkConfigError, MavlinkLink, parse_connection
 from companion.orbit_table import OrbitTable, TableError
 from companion.params import ParamsError, default_params_path, load_params
+from companion.signing import SigningError, load_signing
 from companion.watchdog import Watchdog
 from companion.zenoh_link import ZenohLink
 from companion.zenoh_session import (
@@ -83,6 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", default=None, metavar="PATH",
                    help="per-tick JSON lines ('-' = stdout; default: none)")
     p.add_argument("--tlog", default=None, metavar="PATH", help="also write a MAVLink .tlog")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink2 signing key file (mode 0600: 64 hex digits, 32 raw bytes or a "
+                        "MAVProxy passphrase); signs everything sent, refuses unsigned traffic")
+    p.add_argument("--signing-allow-unsigned", action="store_true",
+                   help="with --signing-key: still accept unsigned incoming messages")
     p.add_argument("--wait-autopilot", type=float, default=0.0, metavar="S",
                    help="give up (exit 3) without an autopilot after S wall seconds (0: never)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
@@ -150,6 +156,13 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
             raise InputError(f"{what} {path}: its folder does not exist")
     if args.duration < 0 or args.max_ticks < 0 or args.wait_autopilot < 0:
         raise InputError("--duration, --max-ticks and --wait-autopilot must be >= 0")
+    signing = None
+    if getattr(args, "signing_key", None):
+        try:
+            signing = load_signing(args.signing_key,
+                                   require_signed=not args.signing_allow_unsigned)
+        except SigningError as exc:
+            raise InputError(str(exc)) from None
     try:
         table = OrbitTable.load(args.table, expected_map_hash=args.expected_map_hash)
     except TableError as exc:
@@ -159,7 +172,8 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
     except InputError:
         table.close()
         raise
-    return {"params": params, "spec": spec, "zopts": zopts, "table": table, "origin": origin}
+    return {"params": params, "spec": spec, "zopts": zopts, "table": table, "origin": origin,
+            "signing": signing}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -207,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
                 cfg["spec"], clock=clock, origin=cfg["origin"],
                 timeout_s=params.companion.mavlink_timeout_s, target_system=args.target_system,
                 tlog_path=args.tlog, on_time=ext.set if ext is not None else None,
-                use_telemetry_time=telemetry,
+                use_telemetry_time=telemetry, signing=cfg["signing"],
             ))
         except OSError as exc:  # port busy, serial device missing
             print(f"relay-companion run: cannot open MAVLink {cfg['spec']}: {exc}",

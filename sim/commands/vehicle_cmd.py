@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 
+from companion.signing import load_key_file
 from companion.zenoh_session import ZenohConfigError, add_zenoh_arguments, options_from_args
 from sim.autopilot.core import DEFAULT_HOME, VehicleConfig, VehicleConfigError
 from sim.fdm import FdmError, Gust, Wind
@@ -98,6 +99,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after this many simulated seconds (default: run until Ctrl-C)")
     p.add_argument("--mission", default="demo", help="Zenoh mission name for the sim clock")
     p.add_argument("--quiet", action="store_true", help="no periodic status lines")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink2 signing key file (mode 0600; see docs/security.md): sign "
+                        "everything, refuse unsigned or wrongly signed messages")
     add_zenoh_arguments(p)
 
 
@@ -127,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
             for k in range(args.count)]
         zopts = options_from_args(args) if (args.connect or args.listen or args.zenoh_config) \
             else None
-        world = World(cfgs, speedup=args.speedup, zenoh_options=zopts, mission=args.mission)
+        key = load_key_file(args.signing_key) if args.signing_key else None
+        world = World(cfgs, speedup=args.speedup, zenoh_options=zopts, mission=args.mission,
+                      signing_key=key)
     except (VehicleConfigError, FdmError, EndpointError, ZenohConfigError, ValueError) as exc:
         print(f"relay-sim vehicle: {exc}", file=sys.stderr)
         return 2
