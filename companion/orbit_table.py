@@ -438,11 +438,12 @@ class OrbitTable:
         per-call overhead), many a vectorised one; both give identical results.
         """
         xy = np.asarray(xy_m, dtype=np.float64)
-        if xy.ndim == 1:
-            xy = xy.reshape(1, -1)
-        if xy.ndim != 2 or xy.shape[1] != 2:
-            raise ValueError(f"lookup: xy_m must be (N, 2), got shape {np.shape(xy_m)}")
-        if xy.shape[0] <= _SCALAR_MAX and self._open:
+        shape = xy.shape
+        if len(shape) != 2 or shape[1] != 2:
+            if shape != (2,):
+                raise ValueError(f"lookup: xy_m must be (N, 2), got shape {np.shape(xy_m)}")
+            xy = xy.reshape(1, 2)
+        if len(xy) <= _SCALAR_MAX and self._open:
             return self._lookup_scalar(xy)
         return self._lookup_vec(xy)
 
@@ -469,8 +470,8 @@ class OrbitTable:
                 out += (x + dx, y + dy, h + s * k, s)
             else:
                 out += _NAN4
-        # array('d') + frombuffer: cheaper than np.array(list) for a few dozen floats
-        a = np.frombuffer(array("d", out), dtype=np.float64).reshape(-1, 4)
+        # an ndarray over array('d'): cheaper than np.array(list) for a few dozen floats
+        a: FloatArray = np.ndarray((len(out) // 4, 4), np.float64, array("d", out))
         std = a[:, 3]
         valid: BoolArray = std == std  # std is NaN exactly where invalid
         return OrbitLookup(a[:, :2], a[:, 2], std, valid)
