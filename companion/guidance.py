@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -127,7 +128,8 @@ class GuidanceCounters:
     fallback_lvfg: int = 0
     no_orbit: int = 0
     orbit_filled: int = 0  # stages whose invalid orbit was filled from a neighbour
-    solve_time_s: list[float] = field(default_factory=list)
+    # the most recent solve times only: a long flight must not grow memory without bound
+    solve_time_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
 
 
 @dataclass(frozen=True, slots=True)
