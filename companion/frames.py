@@ -11,6 +11,7 @@ round trips are accurate to well below a millimetre anywhere a convoy mission is
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -97,6 +98,19 @@ def _ecef_to_geodetic(xyz: FloatArray) -> tuple[FloatArray, FloatArray, FloatArr
     return lat, lon, h
 
 
+@functools.lru_cache(maxsize=64)
+def _frame_of(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[FloatArray, FloatArray]:
+    """(ENU rotation rows in ECEF, ECEF of the origin), computed once per origin."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    rot = np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+    ecef0 = _geodetic_to_ecef(np.radians(np.asarray(lat_deg)), np.radians(np.asarray(lon_deg)),
+                              np.asarray(alt_m, dtype=float))
+    rot.setflags(write=False)
+    ecef0.setflags(write=False)
+    return rot, ecef0
+
+
 @dataclass(frozen=True, slots=True)
 class GeoOrigin:
     """WGS84 origin of a local ENU frame. ``alt_m`` is the AMSL altitude of local z = 0."""
@@ -114,17 +128,10 @@ class GeoOrigin:
             raise ValueError(f"origin altitude {self.alt_m!r} is not finite")
 
     def _rot(self) -> FloatArray:
-        lat, lon = math.radians(self.lat_deg), math.radians(self.lon_deg)
-        sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-        # rows: east, north, up unit vectors in ECEF
-        return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+        return _frame_of(self.lat_deg, self.lon_deg, self.alt_m)[0]
 
     def _ecef0(self) -> FloatArray:
-        return _geodetic_to_ecef(
-            np.radians(np.asarray(self.lat_deg)),
-            np.radians(np.asarray(self.lon_deg)),
-            np.asarray(self.alt_m, dtype=float),
-        )
+        return _frame_of(self.lat_deg, self.lon_deg, self.alt_m)[1]
 
     def to_enu(self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> FloatArray:
         """WGS84 (deg, deg, m AMSL) -> local ENU (..., 3) metres."""
