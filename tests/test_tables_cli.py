@@ -131,3 +131,17 @@ def test_check_along_a_route(real_table, capsys, tmp_path):
     assert out["n_table_valid"] <= out["n_positions"]
     assert gcs_main(["tables", "check", str(real_table), "--route", "nosuchroute"]) == 2
     assert "no built-in route" in capsys.readouterr().err
+
+
+def test_build_on_dask_equals_local(real_table, tmp_path):
+    from distributed import LocalCluster
+
+    out = tmp_path / "dask.tbl"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp",
+                      host="127.0.0.1", dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        rc = gcs_main(["tables", "build", "--out", str(out), "--area", AREA,
+                       "--dask", cluster.scheduler_address, "--no-progress"])
+    assert rc == 0
+    with OrbitTable.load(out) as a, OrbitTable.load(real_table) as b:
+        assert a.header["data_sha256"] == b.header["data_sha256"]
