@@ -139,6 +139,24 @@ class Hub:
     def _on_track(self, sample: Any) -> None:
         self.tracks += 1
 
+    def publish_relay(self, mission: str, seq: int, rec: dict[str, Any] | None,
+                      relay_point: dict[str, Any] | None) -> None:
+        """The relay UAV has no companion: publish its status from the world's ground truth
+        (what its telemetry bridge would), so the monitor draws it and uses it in the chain."""
+        row = next((r for r in (rec or {}).get("v", []) if r["id"] == RELAY[1]), None)
+        if row is None:
+            return
+        orbit = None if relay_point is None else (
+            float(relay_point["x_m"]), float(relay_point["y_m"]), float(relay_point["height_m"]),
+            float(relay_point["radius_m"]))
+        msg = m.StatusMsg(uav_id=RELAY[0], seq=seq, stamp_s=float(rec["t"]),  # type: ignore[index]
+                          state="released", reason="intermediate relay: autopilot loiter, no "
+                          "companion", autopilot="sim", mode=str(row["mode"]),
+                          position_m=(float(row["x"]), float(row["y"]), float(row["z"])),
+                          course_rad=float(row["chi"]), orbit=orbit)
+        with contextlib.suppress(Exception):
+            self.session.put(m.key_status(mission, RELAY[0]), m.encode_status(msg))
+
     def status_of(self, uav_id: str) -> dict[str, Any] | None:
         with self._lock:
             s = self.status.get(uav_id)
@@ -392,7 +410,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 on_ready(run)
             wall_run0 = time.monotonic()
             sim_run0 = hub.sim_t
-            last_print = 0.0
+            last_print = last_relay = 0.0
+            relay_seq = 0
             shot: Any = None
             shot_at = t0 + (cfg.shot_at_s if cfg.shot_at_s is not None else 0.6 * dur)
             while hub.sim_t < t0 + dur + 0.5:
@@ -409,6 +428,10 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                         run.relay_point = rp
                         _say(cfg, f"relay UAV -> ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
                                   f"{rp['height_m']:.0f} m")
+                if cfg.relay and time.monotonic() - last_relay >= 0.5:
+                    last_relay = time.monotonic()
+                    relay_seq += 1
+                    hub.publish_relay(mission, relay_seq, truth.last, run.relay_point)
                 if time.monotonic() - last_print >= 2.0:
                     last_print = time.monotonic()
                     _say(cfg, _progress_line(hub, truth, t0, dur, wall_run0, sim_run0))
