@@ -331,6 +331,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 tl = tlog_dir / f"{names[sysid]}-operator.tlog"
                 link = OperatorLink(names[sysid], int(pv["tcp"]), sysid, tl)
                 links.append(link)
+                kids.before_stop(link.close)  # before the world closes their sockets
                 link.start()
                 run.tlogs[f"{names[sysid]}-operator"] = tl
             # the operator parks the followers on the first orbit, counter-clockwise, until

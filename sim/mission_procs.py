@@ -72,6 +72,11 @@ class Children:
         self.children: list[Child] = []
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("PYTHONUNBUFFERED", "1")
+        self._before_stop: list[Callable[[], object]] = []
+
+    def before_stop(self, fn: Callable[[], object]) -> None:
+        """Call ``fn`` before the children are stopped (e.g. close a client of one of them)."""
+        self._before_stop.append(fn)
 
     def __enter__(self) -> Children:
         return self
@@ -138,6 +143,10 @@ class Children:
         return child.proc.poll()
 
     def stop_all(self) -> None:
+        for fn in self._before_stop:
+            with contextlib.suppress(Exception):
+                fn()
+        self._before_stop = []
         # reverse start order: consumers first, the world (their clock) last
         for c in reversed(self.children):
             with contextlib.suppress(Exception):

@@ -267,3 +267,13 @@ def test_param_overrides_write_a_valid_file_and_refuse_bad_ones(tmp_path: Path, 
         apply_overrides(base, ["uav.tau_x=1"], tmp_path / "q.toml")
     with pytest.raises(ValueError, match=r"--set uav\.tau_v_s=fast"):
         apply_overrides(base, ["uav.tau_v_s=fast"], tmp_path / "r.toml")
+
+
+def test_before_stop_callbacks_run_before_the_children_stop(tmp_path: Path) -> None:
+    seen = []
+    with Children(tmp_path) as kids:
+        c = kids.start("sleeper", [PY, "-c", "import time; time.sleep(60)"])
+        kids.before_stop(lambda: seen.append(c.alive()))
+        kids.before_stop(lambda: 1 / 0)  # a failing callback does not stop the others
+        kids.before_stop(lambda: seen.append("second"))
+    assert seen == [True, "second"] and not c.alive()

@@ -143,31 +143,74 @@ def test_mission_px4(mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
     _check_run(run, tmp_path / "px4")
 
 
-def test_ctrl_c_stops_every_process_and_keeps_the_logs(
-        mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
-    """SIGINT to ``relay-sim mission`` mid-flight: exit 130, no child left, logs kept."""
-    import os
-    import signal
+def _start_mission(case: str, table: Path, out: Path) -> tuple[subprocess.Popen[str], str,
+                                                              list[dict[str, object]]]:
+    """``relay-sim mission`` in a subprocess, returned once it flies (every child up)."""
     import time
 
-    case, table = mission_inputs
-    out = tmp_path / "interrupted"
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim.cli", "mission", case, "--table", str(table), "--out",
          str(out), "--duration", "60", "--no-monitor", "--no-relay"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120.0
+    seen = ""
+    assert proc.stdout is not None
+    while "starts at sim" not in seen:
+        line = proc.stdout.readline()
+        if not line and proc.poll() is not None:
+            raise AssertionError(f"mission ended early:\n{seen}")
+        seen += line
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(seen)
+    kids = json.loads((out / "logs" / "processes.json").read_text())
+    assert {k["name"] for k in kids} >= {"world", "convoy", "companion-uav1", "companion-uav2"}
+    return proc, seen, kids
+
+
+def _all_gone(kids: list[dict[str, object]]) -> None:
+    import os
+
+    for k in kids:
+        pid = int(str(k["pid"]))
+        try:
+            os.kill(pid, 0)
+            alive = Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+        except (ProcessLookupError, OSError):
+            alive = False
+        assert not alive, f"{k['name']} (pid {pid}) survived"
+
+
+def test_a_dying_companion_fails_the_mission_and_stops_the_rest(
+        mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
+    import os
+    import signal
+
+    case, table = mission_inputs
+    proc, seen, kids = _start_mission(case, table, tmp_path / "failed")
     try:
-        deadline = time.monotonic() + 120.0
-        seen = ""
-        assert proc.stdout is not None
-        while "convoy" not in seen or "starts at sim" not in seen:  # flying: every child up
-            line = proc.stdout.readline()
-            assert line or proc.poll() is None, f"mission ended early:\n{seen}"
-            seen += line
-            assert time.monotonic() < deadline, seen
-        kids = json.loads((out / "logs" / "processes.json").read_text())
-        assert {k["name"] for k in kids} >= {"world", "convoy", "companion-uav1",
-                                             "companion-uav2"}
+        victim = next(int(str(k["pid"])) for k in kids if k["name"] == "companion-uav1")
+        os.kill(victim, signal.SIGKILL)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, seen + rest
+    assert "companion-uav1 exited with code -9" in rest
+    assert "EOF on TCP socket" not in rest  # the operator links closed before the world
+    _all_gone(kids)
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_logs(
+        mission_inputs: tuple[str, Path], tmp_path: Path) -> None:
+    """SIGINT to ``relay-sim mission`` mid-flight: exit 130, no child left, logs kept."""
+    import signal
+
+    case, table = mission_inputs
+    out = tmp_path / "interrupted"
+    proc, seen, kids = _start_mission(case, table, out)
+    try:
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
     finally:
@@ -176,12 +219,6 @@ def test_ctrl_c_stops_every_process_and_keeps_the_logs(
             proc.wait()
     assert proc.returncode == 130, seen + rest
     assert "every process stopped, logs kept" in rest
-    for k in kids:
-        try:
-            os.kill(k["pid"], 0)
-            alive = Path(f"/proc/{k['pid']}/stat").read_text().split()[2] != "Z"
-        except (ProcessLookupError, OSError):
-            alive = False
-        assert not alive, f"{k['name']} (pid {k['pid']}) survived the interrupt"
+    _all_gone(kids)
     assert (out / "logs" / "truth.jsonl").stat().st_size > 0
     assert (out / "logs" / "uav1-ticks.jsonl").stat().st_size > 0
