@@ -24,7 +24,9 @@ from tests._companion_peer import free_tcp_port, make_table
 pytestmark = pytest.mark.slow
 mav = mavutil.mavlink
 HOME = (51.9075, 4.4455, 0.0)  # the emulator's default home = the local frame's origin here
-SPEEDUP = 4.0
+# 2.5x leaves the 2-core CI box headroom for four processes: at 4x under load the companions
+# ran late and the PX4 orbit error doubled (a property of the box, not of the product)
+SPEEDUP = 2.5
 TICKS = 320  # 160 s of simulator time (the pair needs ~100 s to settle its phase)
 GUIDANCE = os.environ.get("CONVOY_RELAY_IT_GUIDANCE", "nmpc")  # or lvfg, to compare
 EXTRA = os.environ.get("CONVOY_RELAY_IT_ARGS", "").split()
