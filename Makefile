@@ -29,11 +29,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check companion gcs_bridge sim tests
 	$(VENV)/bin/mypy
 
+# The suite without the board venv build, for quick local runs.
 unit: $(STAMP)
 	$(PY) -m pytest -q
 
+# The whole suite, including the real board-only venv build (CONVOY_BOARD_CHECK=1).
 test: $(STAMP) system-deps lint
-	$(PY) -m pytest -q -p no:cacheprovider
+	CONVOY_BOARD_CHECK=1 $(PY) -m pytest -q -p no:cacheprovider
 
 bench: $(STAMP)
 	$(PY) -m sim.bench

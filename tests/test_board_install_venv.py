@@ -3,9 +3,9 @@ package only, no extras), then check what pip installed and that every companion
 imports there and the board commands run.
 
 It needs PyPI (or pip's cache) for the six board packages and their two dependencies and
-takes 30-70 s on the shared 2-core box (mostly unpacking casadi), over the area's test budget,
-so it runs under ``make board-check`` (CONVOY_BOARD_CHECK=1), not in ``make test``; the fast
-meta_path check in test_board_install_isolation.py runs in ``make test``.
+takes 30-70 s on the shared 2-core box (mostly unpacking casadi), so it runs under
+``make test`` and ``make board-check`` (both set CONVOY_BOARD_CHECK=1) but is skipped by a
+bare ``pytest``; the fast meta_path check in test_board_install_isolation.py always runs.
 """
 
 from __future__ import annotations
