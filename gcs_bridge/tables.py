@@ -404,5 +404,16 @@ def build_table(
         inside_fn=lambda p: np.asarray(umap.building_at(p) >= 0),
         workers=workers, dask=dask, progress=progress, restarts=restarts,
         hyper_subset=hyper_subset,
-        meta={"map_source": str(getattr(umap, "source", "")), "n_buildings": len(umap.buildings)},
+        meta=_map_meta(umap),
     )
+
+
+def _map_meta(umap: Any) -> dict[str, Any]:
+    """What the board needs to know of the map: its WGS84 origin (so ``relay-companion run``
+    needs no ``--origin``), and where it came from."""
+    meta: dict[str, Any] = {"map_source": str(getattr(umap, "source", "")),
+                            "n_buildings": len(umap.buildings)}
+    if umap.origin is not None:
+        o = umap.origin
+        meta["origin"] = {"lat_deg": o.lat_deg, "lon_deg": o.lon_deg, "alt_m": o.alt_m}
+    return meta

@@ -34,6 +34,9 @@ def test_build_writes_a_valid_table_for_the_real_map(real_table):
     with OrbitTable.load(real_table, umap.map_hash, table_params_hash(params)) as t:
         assert t.bounds_m == (400.0, 250.0, 490.0, 330.0)
         assert t.height_inflate_std == params.tables.height_inflate_std
+        # the map's WGS84 origin travels with the table (relay-companion run reads it)
+        o = t.header["meta"]["origin"]
+        assert (o["lat_deg"], o["lon_deg"]) == (umap.origin.lat_deg, umap.origin.lon_deg)
         # no valid cell inside a building
         _, ok = t.to_grid()
         xs, ys = t.grid.node_xy()
