@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 from collections.abc import Callable
 from typing import Any
 
 from pymavlink import mavutil
 
 from companion.datatypes import VehicleState
+from companion.drop_counter import DropCounters
 from companion.frames import (
     GeoOrigin,
     course_and_path_angle,
@@ -60,7 +60,7 @@ def _finite(*vals: float) -> bool:
     return all(isinstance(v, int | float) and math.isfinite(v) for v in vals)
 
 
-class TelemetryDecoder:
+class TelemetryDecoder(DropCounters):
     def __init__(
         self,
         *,
@@ -77,9 +77,7 @@ class TelemetryDecoder:
         self._now = now
         self._on_time = on_time
         self._use_tt = use_telemetry_time
-        self._lock = threading.Lock()
-        self.counters: dict[str, int] = {}
-        self._logged: set[str] = set()
+        self._init_drops("MAVLink", log)
         self.autopilot = ""
         self.vehicle_type = 0
         self.mode = ""
@@ -93,18 +91,6 @@ class TelemetryDecoder:
         self._prev_course: tuple[float, float, float] | None = None  # stamp, chi, gamma
         self._rates = (0.0, 0.0)
 
-    # --- counting -------------------------------------------------------------------------
-    def count(self, kind: str, detail: str = "") -> None:
-        with self._lock:
-            self.counters[kind] = self.counters.get(kind, 0) + 1
-            first = kind not in self._logged
-            self._logged.add(kind)
-        if first:
-            log.warning("MAVLink: dropped %s (%s); further ones are only counted", kind, detail)
-
-    def counters_copy(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.counters)
 
     # --- time -----------------------------------------------------------------------------
     def _stamp(self, time_boot_ms: int | None) -> float:
@@ -130,8 +116,7 @@ class TelemetryDecoder:
                 self.target_system = src_sys  # the first autopilot heard is ours
                 self.target_component = src_comp
         if self.target_system is None:  # nothing is trusted before the autopilot's heartbeat
-            with self._lock:
-                self.counters["before_heartbeat"] = self.counters.get("before_heartbeat", 0) + 1
+            self.count("before_heartbeat", quiet=True)
             return "dropped"
         if src_sys != self.target_system or src_comp != self.target_component:
             self.count("unknown_system", f"{kind} from {src_sys}/{src_comp}")

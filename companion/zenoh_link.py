@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from companion import messages as m
+from companion.drop_counter import DropCounters
 from companion.zenoh_session import ZenohOptions, open_session
 
 log = logging.getLogger("companion.zenoh")
@@ -31,7 +32,7 @@ class Received:
     rx_s: float
 
 
-class ZenohLink:
+class ZenohLink(DropCounters):
     def __init__(
         self,
         opts: ZenohOptions,
@@ -59,8 +60,7 @@ class ZenohLink:
         self._pair_plan: Received | None = None
         self.pair_alive = False
         self.gcs_alive = False
-        self.counters: dict[str, int] = {}
-        self._logged: set[str] = set()
+        self._init_drops("Zenoh", log)
         self._session: Any = None
         self._decls: list[Any] = []
         self._pub_plan: Any = None
@@ -104,18 +104,6 @@ class ZenohLink:
                 log.debug("session close failed: %s", exc)
             self._session = None
 
-    # --- counting -------------------------------------------------------------------------
-    def count(self, kind: str, detail: str = "") -> None:
-        with self._lock:
-            self.counters[kind] = self.counters.get(kind, 0) + 1
-            first = kind not in self._logged
-            self._logged.add(kind)
-        if first:
-            log.warning("Zenoh: dropped %s (%s); further ones are only counted", kind, detail)
-
-    def counters_copy(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.counters)
 
     # --- callbacks (Zenoh's threads) ------------------------------------------------------
     @staticmethod
@@ -149,10 +137,11 @@ class ZenohLink:
             return
         with self._lock:
             old = self._pair_plan
-            if old is not None and msg.stamp_s < old.msg.stamp_s:
-                self.counters["plan_old"] = self.counters.get("plan_old", 0) + 1
-                return
-            self._pair_plan = Received(msg, self._now())
+            stale = old is not None and msg.stamp_s < old.msg.stamp_s
+            if not stale:
+                self._pair_plan = Received(msg, self._now())
+        if stale:
+            self.count("plan_old", quiet=True)
 
     def _on_pair_alive(self, sample: Any) -> None:
         self.pair_alive = sample.kind == zenoh.SampleKind.PUT

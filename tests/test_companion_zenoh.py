@@ -49,7 +49,8 @@ def test_tracks_plans_status_liveliness_and_bad_payloads():
             assert wait(lambda: sum(zl.counters_copy().values()) >= 3)
             c = zl.counters_copy()
             assert c["track_json"] == 1 and c["track_version"] == 1 and c["track_schema"] == 1
-            assert any(r.msg == track for r in zl.take_tracks())  # the good one got through
+            seen: list = []  # the good one got through (it may land just after the bad ones)
+            assert wait(lambda: seen.extend(zl.take_tracks()) or any(r.msg == track for r in seen))
             # the pair: a plan on its key, then one claiming to be someone else
             plan = m.PlanMsg("uav2", 3, 5.0, tuple(m.PlanPoint(5 + k, k, 0, 80) for k in range(3)))
             gcs.put(m.key_plan(mission, "uav2"), m.encode_plan(plan))
