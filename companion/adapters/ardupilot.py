@@ -34,6 +34,7 @@ from companion.adapters.base import (
     Sent,
     TurnRateLoop,
     euler_to_quaternion,
+    hold_target,
     plan_climb_rate,
 )
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
@@ -193,16 +194,10 @@ class ArduPlaneAdapter:
     def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
         """Hand back: ArduPlane loiters at the last orbit centre by itself (DO_REPOSITION)."""
         self.release()
-        vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
-        if not all(math.isfinite(v) for v in vals):
-            raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
-        Envelope.check_position(x=orbit.centre_x_m, y=orbit.centre_y_m, z=orbit.height_m,
-                                r=orbit.radius_m)
-        lat, lon, alt_mm = self.origin.enu_to_mavlink(
-            (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
+        lat, lon, alt_m = hold_target(self.origin, orbit)
         radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)
         self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL,
                               -1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), radius, -1.0,
-                              lat, lon, alt_mm / 1000.0)
+                              lat, lon, alt_m)
         return [Sent("reposition", {"lat_e7": float(lat), "lon_e7": float(lon),
-                                    "alt_amsl_m": alt_mm / 1000.0, "radius_m": radius})]
+                                    "alt_amsl_m": alt_m, "radius_m": radius})]

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
+from companion.frames import GeoOrigin
 from companion.params import EnvelopeParams
 
 
@@ -138,6 +139,18 @@ class Envelope:
             clamped.append("lateral_accel")
             self._count("lateral_accel")
         return out
+
+
+def hold_target(origin: GeoOrigin, orbit: Orbit) -> tuple[int, int, float]:
+    """The hand-back loiter point of an orbit as MAVLink (lat 1e7, lon 1e7, alt AMSL m),
+    after the same finiteness and range checks as every other position sent."""
+    vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
+    if not all(math.isfinite(v) for v in vals):
+        raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
+    Envelope.check_position(x=orbit.centre_x_m, y=orbit.centre_y_m, z=orbit.height_m,
+                            r=orbit.radius_m)
+    lat, lon, alt_mm = origin.enu_to_mavlink((orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
+    return lat, lon, alt_mm / 1000.0
 
 
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:

@@ -34,6 +34,7 @@ from companion.adapters.base import (
     Sent,
     TurnRateLoop,
     euler_to_quaternion,
+    hold_target,
     plan_climb_rate,
 )
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
@@ -235,19 +236,13 @@ class Px4Adapter:
     def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
         """Hand back: PX4 Hold (AUTO.LOITER) at the last orbit centre."""
         self.release()
-        vals = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, orbit.radius_m)
-        if not all(math.isfinite(v) for v in vals):
-            raise CommandRefused(f"hold orbit {vals} is not finite: nothing sent")
-        Envelope.check_position(x=orbit.centre_x_m, y=orbit.centre_y_m, z=orbit.height_m,
-                                r=orbit.radius_m)
-        lat, lon, alt_mm = self.origin.enu_to_mavlink(
-            (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m))
+        lat, lon, alt_m = hold_target(self.origin, orbit)
         self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL, -1.0,
                               float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), orbit.radius_m,
-                              math.nan, lat, lon, alt_mm / 1000.0)
+                              math.nan, lat, lon, alt_m)
         self.port.command_long(mav.MAV_CMD_DO_SET_MODE,
                                float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                float(PX4_MAIN_AUTO), float(PX4_AUTO_LOITER))
         return [Sent("reposition_and_hold", {"lat_e7": float(lat), "lon_e7": float(lon),
-                                             "alt_amsl_m": alt_mm / 1000.0,
+                                             "alt_amsl_m": alt_m,
                                              "custom_mode": float(px4_custom_mode(4, 3))})]
