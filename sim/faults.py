@@ -123,3 +123,49 @@ class FaultyGuidance:
         finally:
             if self.late_timer is not None:
                 self.late_timer.disarm()
+
+
+class GpsNoise:
+    """A relay ``transform_down``: Gaussian noise (``sigma_m`` horizontal, ``sigma_z_m``
+    vertical, ``sigma_v_m_s`` on the velocity) on every GLOBAL_POSITION_INT the autopilot
+    sends, re-packed as the same system (unsigned links only). Seeded."""
+
+    def __init__(self, sigma_m: float = 2.0, sigma_z_m: float = 3.0, sigma_v_m_s: float = 0.3,
+                 seed: int = 0) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        self._mav2 = mav2
+        self._parser = mav2.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._rng = random.Random(seed)
+        self.sigma_m, self.sigma_z_m, self.sigma_v = sigma_m, sigma_z_m, sigma_v_m_s
+        self.noised = 0
+
+    def __call__(self, data: bytes) -> bytes:
+        import math
+
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception:
+            return data
+        if not any(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs):
+            return data
+        out = b""
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                continue
+            if m.get_type() == "GLOBAL_POSITION_INT":
+                g = self._rng.gauss
+                dlat = g(0.0, self.sigma_m) / 6_371_000.0
+                dlon = g(0.0, self.sigma_m) / (6_371_000.0 * max(0.1, math.cos(m.lat * 1e-7 * math.pi / 180)))
+                m.lat = int(m.lat + math.degrees(dlat) * 1e7)
+                m.lon = int(m.lon + math.degrees(dlon) * 1e7)
+                m.alt = int(m.alt + g(0.0, self.sigma_z_m) * 1000)
+                m.vx = max(-32768, min(32767, int(m.vx + g(0.0, self.sigma_v) * 100)))
+                m.vy = max(-32768, min(32767, int(m.vy + g(0.0, self.sigma_v) * 100)))
+                self.noised += 1
+            packer = self._mav2.MAVLink(None, srcSystem=m.get_srcSystem(),
+                                        srcComponent=m.get_srcComponent())
+            packer.seq = m.get_seq()
+            out += m.pack(packer)
+        return out

@@ -10,6 +10,7 @@ the ``outage`` window. Deterministic: one seeded RNG, and time comes from an inj
 ``max_queue`` datagrams wait per direction (the oldest is dropped beyond, counted).
 Loopback only: any other address is refused.
 
+``transform_down`` may rewrite what the autopilot sends (e.g. :class:`sim.faults.GpsNoise`).
 Drive it with :meth:`LossyRelay.pump` from your own loop, or :meth:`start` a thread.
 """
 
@@ -70,12 +71,14 @@ class LossyRelay:
 
     def __init__(self, target: tuple[str, int], faults: LinkFaults, *, front_port: int = 0,
                  host: str = "127.0.0.1", seed: int = 0,
-                 now: Callable[[], float] = time.monotonic) -> None:
+                 now: Callable[[], float] = time.monotonic,
+                 transform_down: Callable[[bytes], bytes] | None = None) -> None:
         self.target = (_loopback(target[0]), int(target[1]))
         self.faults = faults
         self.now = now
         self.rng = random.Random(seed)
         self.counts = RelayCounts()
+        self.transform_down = transform_down  # rewrite autopilot -> companion datagrams
         self._front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -150,6 +153,8 @@ class LossyRelay:
                         self._client = addr
                     elif addr != self.target:
                         continue  # only the autopilot may answer through the back socket
+                    elif self.transform_down is not None:
+                        data = self.transform_down(data)
                     self._admit(direction, data, t)
             n = 0
             for direction, q in self._queues.items():
