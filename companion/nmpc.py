@@ -11,8 +11,9 @@ so the decision vector is the N controls plus one slack per stage), solved every
   an exact penalty ``mu_c (s_k + s_k^2 / 2)`` in the cost: the problem is always feasible,
   and with no violation available the slack is zero, so the constraint holds exactly;
 - warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
-- solver by measurement (docs/benchmarks.md): ``sqpmethod`` + ``qrqp`` with the exact
-  Hessian (default, params.nmpc.solver) or IPOPT; one stacked parameter vector per call.
+- solver by measurement (docs/benchmarks.md): ``sqpmethod`` with the ``daqp`` QP solver and a
+  Gauss-Newton Hessian, as generated C code where a compiler is available (the default,
+  params.nmpc.solver = "sqpmethod"), or IPOPT; one stacked parameter vector per call.
 
 A failed or late solve falls back, for that tick, to the last plan shifted, then to LVFG;
 every case is counted in :attr:`Nmpc.counters`.

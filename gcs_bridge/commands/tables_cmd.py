@@ -111,7 +111,7 @@ def _build(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not args.no_progress and not args.json:
         print(f"building {out} for {umap.source} ({umap.n_buildings} buildings, "
-              f"bounds {umap.bounds}); map hash {umap.map_hash[:12]}", file=sys.stderr)
+              f"bounds {umap.bounds}); map hash {umap.map_hash}", file=sys.stderr)
     rep = build_table(umap, params, out, area=args.area, workers=args.workers, dask=args.dask,
                       progress=not args.no_progress, restarts=args.restarts,
                       hyper_subset=args.hyper_subset)
