@@ -305,7 +305,11 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                     *route_args(cfg.case), "--params", str(params_path), "--no-chain",
                     "--out", str(relay_json), "--publish", *zc], critical=False)
             # 3. the world
-            vehicles = [{**v, "personality": cfg.personality} for v in layout]
+            # the following UAVs are set up as `relay-companion preflight` demands of a real
+            # autopilot: a bank limit above the envelope's (ArduPlane's default is 45 deg)
+            setup = ({"ROLL_LIMIT_DEG": params.envelope.bank_max_deg + 5.0}
+                     if cfg.personality == "ardupilot" else {})
+            vehicles = [{**v, "personality": cfg.personality, "params": setup} for v in layout]
             if cfg.relay:
                 vehicles.append({"name": RELAY[0], "sysid": RELAY[1],
                                  "personality": cfg.personality, "x_m": gx, "y_m": gy,

@@ -87,7 +87,7 @@ class Children:
     def start(self, name: str, argv: Sequence[str], *, critical: bool = True,
               stdin: bool = False) -> Child:
         log_path = self.log_dir / f"{name}.log"
-        log_file = log_path.open("ab")
+        log_file = log_path.open("wb")  # a run again in the same folder: fresh logs, no stale READY
         log_file.write(f"$ {' '.join(argv)}\n".encode())
         log_file.flush()
         try:

@@ -77,6 +77,16 @@ def test_a_dead_critical_child_fails_the_mission_with_its_log(tmp_path: Path) ->
             wait_for(lambda: False, 20.0, "nothing", kids)
 
 
+def test_a_second_run_in_the_same_folder_reads_its_own_log(tmp_path: Path) -> None:
+    """A mission run again into the same --out folder must not find the first run's READY
+    line (with the first run's ports) in the world's log."""
+    for port in (1111, 2222):
+        with Children(tmp_path) as kids:
+            child = kids.start("world", [PY, "-c", f"print('READY {port}', flush=True)"])
+            m = wait_for(lambda c=child: log_match(c, r"^READY (\d+)$"), 20.0, "READY", kids)
+            assert m.group(1) == str(port)
+
+
 def test_wait_for_times_out_naming_what(tmp_path: Path) -> None:
     with pytest.raises(MissionError, match=r"timed out after 0\.2 s waiting for the answer"):
         wait_for(lambda: None, 0.2, "the answer")
