@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.clock import MonotonicClock
 from companion.datatypes import OrbitLookup, VehicleState
 from companion.params import Params, ParamsError, load_params
 
@@ -416,15 +417,16 @@ def check_zenoh(opts: Any, mission: str | None, timeout_s: float = 5.0) -> Check
     except Exception as exc:  # client mode fails to open when nothing answers
         return _fail(name, f"cannot reach {', '.join(endpoints)}: {exc}".split(" at /")[0])
     try:
-        deadline = time.monotonic() + timeout_s
+        clock = MonotonicClock()
+        deadline = clock.now() + timeout_s
         routers: list[str] = []
         peers: list[str] = []
-        while time.monotonic() < deadline:
+        while clock.now() < deadline:
             routers = [str(z) for z in session.info.routers_zid()]
             peers = [str(z) for z in session.info.peers_zid()]
             if routers or peers:
                 break
-            time.sleep(0.05)
+            clock.sleep_until(clock.now() + 0.05)
         if not (routers or peers):
             return _fail(name, f"no Zenoh router or peer reachable at {', '.join(endpoints)} "
                          f"within {timeout_s:g} s")
