@@ -33,20 +33,21 @@ def _is_casadi(*args: Any) -> bool:
     return any(isinstance(a, ca.SX | ca.MX | ca.DM) for a in args)
 
 
+def _np_stack(*e: Any) -> Any:
+    return np.array(e, dtype=float)
+
+
+def _backend(x: Any, u: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """(x, u, cos, sin, stack) for CasADi symbols or numpy arrays: the model is written once."""
+    if _is_casadi(x, u):
+        return x, u, ca.cos, ca.sin, ca.vertcat
+    return np.asarray(x, dtype=float), np.asarray(u, dtype=float), np.cos, np.sin, _np_stack
+
+
 def xdot(x: Any, u: Any, uav: UavParams) -> Any:
     """Eq. (10): the time derivative of the state. numpy in -> numpy (8,) out; CasADi in ->
     CasADi (8, 1) out."""
-    if _is_casadi(x, u):
-        cos: Any = ca.cos
-        sin: Any = ca.sin
-        stack: Any = ca.vertcat
-    else:
-        x = np.asarray(x, dtype=float)
-        u = np.asarray(u, dtype=float)
-        cos, sin = np.cos, np.sin
-
-        def stack(*e: Any) -> Any:
-            return np.array(e, dtype=float)
+    x, u, cos, sin, stack = _backend(x, u)
 
     chi, gamma, v = x[ICHI], x[IGAMMA], x[IV]
     return stack(
@@ -80,17 +81,7 @@ def lag_simpson_step(x: Any, u: Any, uav: UavParams, ts_s: float) -> Any:
     first-order lags (speed, course rate, path-angle rate) and their integrals (course,
     path angle) exactly, the position by Simpson's rule on the exact v, chi, gamma at 0,
     Ts/2 and Ts. Cheaper than RK4 and more accurate for Ts/tau = 1.5 (numpy or CasADi)."""
-    if _is_casadi(x, u):
-        cos: Any = ca.cos
-        sin: Any = ca.sin
-        stack: Any = ca.vertcat
-    else:
-        x = np.asarray(x, dtype=float)
-        u = np.asarray(u, dtype=float)
-        cos, sin = np.cos, np.sin
-
-        def stack(*e: Any) -> Any:
-            return np.array(e, dtype=float)
+    x, u, cos, sin, stack = _backend(x, u)
 
     def lag(y0: Any, target: Any, tau: float, t: float) -> tuple[Any, Any]:
         """(y(t), integral of y over [0, t]) for y' = (target - y)/tau."""

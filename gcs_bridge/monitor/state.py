@@ -86,39 +86,35 @@ class MonitorState:
             self.track, self.track_rx_s = msg, self.clock.now()
             self.received["track"] += 1
 
-    def on_status(self, key: str, payload: bytes) -> None:
+    def _for_uav(self, what: str, key: str, payload: bytes, decode: Any) -> Any:
+        """Decode a per-UAV payload whose uav_id must match its key; count and drop a bad
+        one (returns None). Call with the lock held; returns (msg, uav state)."""
         try:
-            msg = m.decode_status(payload)
-            if key and not key.endswith(f"/uav/{msg.uav_id}/status"):
+            msg = decode(payload)
+            if key and not key.endswith(f"/uav/{msg.uav_id}/{what}"):
                 raise m.PayloadError("field", f"uav_id {msg.uav_id!r} does not match key {key}")
+            return msg, self._uav(msg.uav_id)
         except m.PayloadError as exc:
-            self.bad[f"status/{exc.kind}"] += 1
-            return
+            self.bad[f"{what}/{exc.kind}"] += 1
+            return None
+
+    def on_status(self, key: str, payload: bytes) -> None:
         with self._lock:
-            try:
-                u = self._uav(msg.uav_id)
-            except m.PayloadError as exc:
-                self.bad[f"status/{exc.kind}"] += 1
+            got = self._for_uav("status", key, payload, m.decode_status)
+            if got is None:
                 return
+            msg, u = got
             u.status, u.status_rx_s = msg, self.clock.now()
             if msg.position_m is not None:
                 u.trail.append(msg.position_m)
             self.received["status"] += 1
 
     def on_plan(self, key: str, payload: bytes) -> None:
-        try:
-            msg = m.decode_plan(payload)
-            if key and not key.endswith(f"/uav/{msg.uav_id}/plan"):
-                raise m.PayloadError("field", f"uav_id {msg.uav_id!r} does not match key {key}")
-        except m.PayloadError as exc:
-            self.bad[f"plan/{exc.kind}"] += 1
-            return
         with self._lock:
-            try:
-                u = self._uav(msg.uav_id)
-            except m.PayloadError as exc:
-                self.bad[f"plan/{exc.kind}"] += 1
+            got = self._for_uav("plan", key, payload, m.decode_plan)
+            if got is None:
                 return
+            msg, u = got
             u.plan, u.plan_rx_s = msg, self.clock.now()
             self.received["plan"] += 1
 
