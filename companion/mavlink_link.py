@@ -169,6 +169,7 @@ class MavlinkLink:
             now=clock.now,
         )
         self._last_heartbeat_rx_s = -math.inf
+        self._last_rx_s = -math.inf  # any accepted message from our autopilot
         self.reconnects = 0
         self.open_errors = 0
         self._streams_requested = False
@@ -261,8 +262,13 @@ class MavlinkLink:
             n += 1
             if self._tlog is not None and msg.get_type() != "BAD_DATA":
                 self._write_tlog(msg.get_msgbuf())
-            if self.decoder.handle(msg) == "heartbeat":
-                self._last_heartbeat_rx_s = self.silence_clock.now()
+            kind = self.decoder.handle(msg)
+            if kind == "heartbeat":
+                self._last_heartbeat_rx_s = self._last_rx_s = self.silence_clock.now()
+            elif kind != "dropped" and not self.silent():
+                # from our autopilot and well formed: the link stays alive. Once it was
+                # silent, only a heartbeat (fresh mode and arming) brings it back.
+                self._last_rx_s = self.silence_clock.now()
                 if conn.mav.srcSystem != self.decoder.target_system:
                     conn.mav.srcSystem = self.decoder.target_system
                 if not self._streams_requested:
@@ -295,9 +301,22 @@ class MavlinkLink:
     def heartbeat_age_s(self) -> float:
         return self.silence_clock.now() - self._last_heartbeat_rx_s
 
+    def rx_age_s(self) -> float:
+        """Seconds since the last accepted message of any kind from our autopilot."""
+        return self.silence_clock.now() - self._last_rx_s
+
     def silent(self) -> bool:
-        """No autopilot heartbeat for ``timeout_s`` (or never)."""
-        return self.heartbeat_age_s() > self.timeout_s
+        """Nothing accepted from our autopilot for ``timeout_s`` (or no heartbeat ever).
+
+        While the link is up, any well-formed message from the autopilot keeps it up: on a
+        lossy radio three 1 Hz heartbeats in a row are lost far more often than all of the
+        10-50 Hz telemetry. Once silent (a gap longer than ``timeout_s`` on the silence
+        clock, also one seen only afterwards when that clock jumped), the link is back only
+        with the next heartbeat.
+        """
+        if math.isinf(self._last_heartbeat_rx_s):
+            return True
+        return self.rx_age_s() > self.timeout_s
 
     def wait_autopilot(self, wall_timeout_s: float) -> bool:
         """Block (pumping) until an autopilot heartbeat arrived; False after the timeout."""
@@ -323,7 +342,9 @@ class MavlinkLink:
         return out
 
     def state(self) -> VehicleState | None:
-        """The latest complete, fresh vehicle state, or None."""
+        """The latest complete, fresh vehicle state, or None (also while the link is silent)."""
+        if self.silent():
+            return None
         return self.decoder.state(max_age_s=self.timeout_s)
 
     def ack(self, command: int) -> CommandAck | None:

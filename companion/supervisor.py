@@ -18,7 +18,7 @@ States (``State``) and what the companion does in each:
   commanding. A fresh track (age <= ``fresh_s``) in the control mode re-engages.
 - ``released``: the pilot took the mode away: stop commanding at once, report it, never
   fight; re-engage only when the pilot gives the mode back.
-- ``link_lost``: no autopilot heartbeat for ``mavlink_timeout_s``: stop commanding, keep
+- ``link_lost``: no message from the autopilot for ``mavlink_timeout_s``: stop commanding, keep
   reconnecting.
 """
 
@@ -131,7 +131,7 @@ class Supervisor:
         if not o.autopilot_seen:
             return State.STARTING, ("no autopilot heartbeat yet",)
         if not o.link_ok:
-            return State.LINK_LOST, (f"no autopilot heartbeat for {p.mavlink_timeout_s:g} s",)
+            return State.LINK_LOST, (f"no message from the autopilot for {p.mavlink_timeout_s:g} s",)
         if not o.in_control:
             if prev == State.HANDED_BACK:
                 return State.HANDED_BACK, (f"autopilot in {o.mode or '?'} after hand-back",)

@@ -108,10 +108,11 @@ class ScriptedAutopilot:
         self.mav.heartbeat_send(mav.MAV_TYPE_FIXED_WING, st.autopilot, base, st.custom_mode,
                                 mav.MAV_STATE_ACTIVE)
 
-    def send_telemetry(self, dt_s: float = 0.1) -> None:
+    def send_telemetry(self, dt_s: float = 0.1, heartbeat: bool = True) -> None:
         st = self.st
         st.time_boot_ms += int(dt_s * 1000)
-        self.send_heartbeat()
+        if heartbeat:
+            self.send_heartbeat()
         lat, lon, alt = ORIGIN.enu_to_mavlink((st.x_m, st.y_m, st.z_m))
         chi = math.atan2(st.vy_m_s, st.vx_m_s)
         hdg = course_to_heading_deg(chi)

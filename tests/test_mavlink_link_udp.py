@@ -96,6 +96,48 @@ def test_heartbeat_autopilot_kind_and_state_in_local_frame():
         assert link.state() is None  # stale state is never handed out
 
 
+def test_link_liveness_is_any_message_from_our_autopilot_not_only_heartbeats():
+    """On a lossy radio three 1 Hz heartbeats in a row go missing far more often than all
+    telemetry: telemetry alone keeps the link alive; a stranger's traffic does not."""
+    port = free_udp_port()
+    clock = ManualClock(0.0)
+    with ScriptedAutopilot(port) as peer, MavlinkLink(
+        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
+        silence_clock=clock,
+    ) as link:
+        peer.wait_connected()
+        assert _pump_until(link, peer, lambda: link.state() is not None)
+        for _ in range(10):  # 5 s of telemetry without a single heartbeat
+            clock.advance(0.5)
+            peer.send_telemetry(heartbeat=False)
+            for _ in range(50):
+                peer.poll(0.01)
+                link.pump(blocking_s=0.02)
+                if link.rx_age_s() == 0.0:
+                    break
+            assert link.rx_age_s() == 0.0, "telemetry did not arrive"
+        assert link.heartbeat_age_s() > link.timeout_s
+        assert not link.silent()
+        assert link.state() is not None
+        clock.advance(link.timeout_s + 0.5)  # then nothing at all
+        assert link.silent() and link.state() is None
+
+
+def test_no_heartbeat_ever_is_silent_even_with_telemetry():
+    port = free_udp_port()
+    clock = ManualClock(0.0)
+    with ScriptedAutopilot(port) as peer, MavlinkLink(
+        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
+        silence_clock=clock,
+    ) as link:
+        peer.wait_connected()
+        for _ in range(20):
+            peer.send_telemetry(heartbeat=False)
+            peer.poll(0.02)
+            link.pump(blocking_s=0.02)
+        assert link.silent() and not link.autopilot and link.state() is None
+
+
 def test_px4_told_apart_by_heartbeat_and_mode_decoded():
     port = free_udp_port()
     clock = ManualClock(0.0)
@@ -232,3 +274,23 @@ def test_reconnect_to_a_dead_tcp_server_is_counted_not_raised():
     assert link.state() is None and link.silent()
     assert link.send_heartbeat() is False
     link.close()
+
+
+def test_after_a_silence_only_a_heartbeat_brings_the_link_back():
+    port = free_udp_port()
+    clock = ManualClock(0.0)
+    with ScriptedAutopilot(port) as peer, MavlinkLink(
+        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
+        silence_clock=clock,
+    ) as link:
+        peer.wait_connected()
+        assert _pump_until(link, peer, lambda: link.state() is not None)
+        clock.advance(link.timeout_s + 1.0)  # an outage (or a jump of the telemetry clock)
+        assert link.silent()
+        for _ in range(10):  # telemetry resumes, but no heartbeat yet
+            peer.send_telemetry(heartbeat=False)
+            peer.poll(0.02)
+            link.pump(blocking_s=0.02)
+        assert link.silent() and link.state() is None
+        assert _pump_until(link, peer, lambda: not link.silent())  # with heartbeats
+        assert link.state() is not None
