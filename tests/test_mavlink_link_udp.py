@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from pymavlink import mavutil
@@ -58,6 +61,19 @@ def test_bad_connection_strings(text, why):
         parse_connection(text)
 
 
+@contextlib.contextmanager
+def _linked(t0_s: float, **kw: Any) -> Iterator[tuple[ScriptedAutopilot, MavlinkLink, ManualClock]]:
+    """A scripted autopilot and a MavlinkLink to it over UDP, both clocks one ManualClock."""
+    port = free_udp_port()
+    clock = ManualClock(t0_s)
+    with ScriptedAutopilot(port) as peer, MavlinkLink(
+        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
+        silence_clock=clock, **kw,
+    ) as link:
+        peer.wait_connected()
+        yield peer, link, clock
+
+
 def _pump_until(link: MavlinkLink, peer: ScriptedAutopilot, cond, n: int = 40) -> bool:
     for _ in range(n):
         peer.send_telemetry()
@@ -69,13 +85,7 @@ def _pump_until(link: MavlinkLink, peer: ScriptedAutopilot, cond, n: int = 40) -
 
 
 def test_heartbeat_autopilot_kind_and_state_in_local_frame():
-    port = free_udp_port()
-    clock = ManualClock(10.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(10.0) as (peer, link, clock):
         hb = peer.of_type("HEARTBEAT")[0]
         assert hb.type == mav.MAV_TYPE_ONBOARD_CONTROLLER
         assert hb.get_srcComponent() == COMPANION_COMPONENT
@@ -99,13 +109,7 @@ def test_heartbeat_autopilot_kind_and_state_in_local_frame():
 def test_link_liveness_is_any_message_from_our_autopilot_not_only_heartbeats():
     """On a lossy radio three 1 Hz heartbeats in a row go missing far more often than all
     telemetry: telemetry alone keeps the link alive; a stranger's traffic does not."""
-    port = free_udp_port()
-    clock = ManualClock(0.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0) as (peer, link, clock):
         assert _pump_until(link, peer, lambda: link.state() is not None)
         for _ in range(10):  # 5 s of telemetry without a single heartbeat
             clock.advance(0.5)
@@ -124,13 +128,7 @@ def test_link_liveness_is_any_message_from_our_autopilot_not_only_heartbeats():
 
 
 def test_no_heartbeat_ever_is_silent_even_with_telemetry():
-    port = free_udp_port()
-    clock = ManualClock(0.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0) as (peer, link, _clock):
         for _ in range(20):
             peer.send_telemetry(heartbeat=False)
             peer.poll(0.02)
@@ -139,13 +137,7 @@ def test_no_heartbeat_ever_is_silent_even_with_telemetry():
 
 
 def test_px4_told_apart_by_heartbeat_and_mode_decoded():
-    port = free_udp_port()
-    clock = ManualClock(0.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0) as (peer, link, _clock):
         peer.st.autopilot = mav.MAV_AUTOPILOT_PX4
         peer.st.custom_mode = (4 << 16) | (3 << 24)
         assert _pump_until(link, peer, lambda: link.state() is not None)
@@ -156,13 +148,7 @@ def test_px4_told_apart_by_heartbeat_and_mode_decoded():
 
 
 def test_garbage_nan_out_of_range_and_other_systems_are_counted_and_dropped():
-    port = free_udp_port()
-    clock = ManualClock(0.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0) as (peer, link, _clock):
         assert _pump_until(link, peer, lambda: link.state() is not None)
         good = link.state()
         m = peer.mav
@@ -191,13 +177,7 @@ def test_garbage_nan_out_of_range_and_other_systems_are_counted_and_dropped():
 
 
 def test_commands_are_acked_and_statustext_and_named_values_arrive():
-    port = free_udp_port()
-    clock = ManualClock(5.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(5.0) as (peer, link, _clock):
         assert _pump_until(link, peer, lambda: link.state() is not None)
         peer.st.ack_results[mav.MAV_CMD_GUIDED_CHANGE_SPEED] = mav.MAV_RESULT_FAILED
         link.command_int(mav.MAV_CMD_GUIDED_CHANGE_SPEED, mav.MAV_FRAME_GLOBAL, 0, 45.0)
@@ -215,14 +195,8 @@ def test_commands_are_acked_and_statustext_and_named_values_arrive():
 
 
 def test_tlog_records_both_directions(tmp_path):
-    port = free_udp_port()
-    clock = ManualClock(0.0)
     tlog = tmp_path / "flight.tlog"
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock, tlog_path=tlog,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0, tlog_path=tlog) as (peer, link, _clock):
         assert _pump_until(link, peer, lambda: link.state() is not None)
     log = mavutil.mavlink_connection(str(tlog))
     kinds = set()
@@ -277,13 +251,7 @@ def test_reconnect_to_a_dead_tcp_server_is_counted_not_raised():
 
 
 def test_after_a_silence_only_a_heartbeat_brings_the_link_back():
-    port = free_udp_port()
-    clock = ManualClock(0.0)
-    with ScriptedAutopilot(port) as peer, MavlinkLink(
-        parse_connection(f"udpout:127.0.0.1:{port}"), clock=clock, origin=ORIGIN,
-        silence_clock=clock,
-    ) as link:
-        peer.wait_connected()
+    with _linked(0.0) as (peer, link, clock):
         assert _pump_until(link, peer, lambda: link.state() is not None)
         clock.advance(link.timeout_s + 1.0)  # an outage (or a jump of the telemetry clock)
         assert link.silent()
