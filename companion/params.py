@@ -104,6 +104,7 @@ class CompanionParams:
     track_hold_s: float
     pair_timeout_s: float
     mavlink_timeout_s: float
+    engage_bank_rate_deg_s: float
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,12 +1,13 @@
 """Vehicle-side faults in SITL (ArduPlane emulator with JSBSim, real MavlinkLink over UDP,
 the real companion loop): 8 m/s wind with turbulence and a gust plus GPS noise (injected
 by sim.faults.GpsNoise in our relay) keeps the companion engaged and every command in the
-envelope; the companion killed mid-flight and restarted picks up again, engaged within a
-few ticks, at the same speed (the roll command steps, measured and bounded: see the test)."""
+envelope; the companion killed mid-flight and restarted picks up again, engaged within a few ticks, at
+the same speed, its first roll commands slewing from the aircraft's bank (no jump)."""
 
 from __future__ import annotations
 
 import io
+import itertools
 import math
 import threading
 import time
@@ -120,10 +121,41 @@ def test_wind_gusts_turbulence_and_gps_noise(params, table):
     assert np.median(e) < 2.0 * params.orbit.r_d_m
 
 
+class BankRecorder:
+    """The aircraft's true bank (JSBSim ground truth, not telemetry) against simulator time."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.rows: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            st = self.world.states()[0]
+            self.rows.append((st.t_s, st.roll_rad))
+            time.sleep(0.005)
+
+    def __enter__(self) -> BankRecorder:
+        self._th.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._th.join(timeout=5)
+
+    def at(self, t_s: float) -> float:
+        t = np.array([r[0] for r in self.rows])
+        return float(np.interp(t_s, t, [r[1] for r in self.rows]))
+
+
 def test_companion_killed_and_restarted_mid_flight_picks_up_without_a_jump(params, table):
     cfg = VehicleConfig(personality="ardupilot", udp_port=0, tcp_port=-1, start="air",
                         start_alt_m=100.0, boot_delay_s=0.0)
-    with World([cfg], speedup=8.0) as w, OrbitTable.load(table) as orbits:
+    rate = math.radians(params.companion.engage_bank_rate_deg_s)
+    step = rate * params.companion.tick_s
+    with World([cfg], speedup=8.0) as w, OrbitTable.load(table) as orbits, \
+            BankRecorder(w) as truth:
         port = w.vehicles[0].udp_port
         assert port is not None
         w.start()
@@ -138,26 +170,38 @@ def test_companion_killed_and_restarted_mid_flight_picks_up_without_a_jump(param
         with companion(params, w, orbits, port, convoy=convoy) as b:
             assert b.wait(lambda: b.comp.supervisor.state == State.ENGAGED, 5.0), \
                 b.comp.supervisor.reasons
-            b.wait(lambda: False, 10.0)
+            b.wait(lambda: False, 20.0)
             rows_b = b.lines()
             err_b = b.orbit_error()
         w.stop()
     first_engaged = next(i for i, r in enumerate(rows_b) if r["state"] == "engaged")
     assert first_engaged <= 4  # engaged within 2 s of starting
     ra = [x["roll_rad"] for x in _sent(rows_a, "attitude_override")]
-    rb = [x["roll_rad"] for x in _sent(rows_b, "attitude_override")]
+    ob = [(r["t"], x) for r in rows_b for x in r.get("sent", [])
+          if x["kind"] == "attitude_override" and "bank_measured_rad" in x]
+    rb = [x["roll_rad"] for _, x in ob]
     va = [x["airspeed_m_s"] for x in _sent(rows_a, "change_speed")]
     vb = [x["airspeed_m_s"] for x in _sent(rows_b, "change_speed")]
-    jump_roll = abs(rb[0] - ra[-1])
-    print(f"FAULT-RESTART roll before {math.degrees(ra[-1]):.1f} deg, after "
-          f"{math.degrees(rb[0]):.1f} deg; speed {va[-1]:.1f} -> {vb[0]:.1f} m/s; "
+    t0, first = ob[0]
+    true0 = truth.at(t0)
+    slewed = sum(1 for _, x in ob if "bank_slew" in x.get("clamped", []))
+    steps_a = np.degrees(np.abs(np.diff(ra)))  # the steps of a companion in normal flight
+    print(f"FAULT-RESTART roll command before {math.degrees(ra[-1]):.1f} deg; after: aircraft "
+          f"bank {math.degrees(first['bank_measured_rad']):.1f} deg measured, "
+          f"{math.degrees(true0):.1f} deg true, first command {math.degrees(rb[0]):.1f} deg, "
+          f"{slewed} slewed commands (companion a, whole run: steps p50 {np.median(steps_a):.1f}, "
+          f"p95 {np.percentile(steps_a, 95):.1f}, max {steps_a.max():.1f} deg); speed {va[-1]:.1f} -> {vb[0]:.1f} m/s; "
           f"orbit err after {err_b:.1f} m")
-    # Speed picks up where it was; the roll does NOT fully: a fresh companion has no memory
-    # of its last command and its first LVFG commands may go to the bank limit (measured
-    # 17-19 deg step from the last command before the kill). Bounded here as a regression
-    # check; a slew limit at engagement belongs in the adapter (see docs/reliability.md).
-    assert abs(vb[0] - va[-1]) <= 1.0
-    assert jump_roll <= math.radians(25.0)
+    # No jump: the first command of the restarted companion is within one slew step
+    # (engage_bank_rate_deg_s x tick_s) of the aircraft's bank (as measured, and as JSBSim
+    # has it, give or take the telemetry's age), and every later one within rate x dt of
+    # the one before until the command is reached (log: 4 dp).
+    assert abs(rb[0] - first["bank_measured_rad"]) <= step + 1e-3
+    assert abs(rb[0] - true0) <= step + math.radians(5.0)
+    for (ta, xa), (tb, xb) in itertools.pairwise(ob):
+        if "bank_slew" in xb.get("clamped", []):
+            dt = min(tb - ta, params.companion.tick_s)
+            assert abs(xb["roll_rad"] - xa["roll_rad"]) <= rate * dt + 1e-3, (ta, tb)
+    assert abs(vb[0] - va[-1]) <= 1.0  # the speed picks up where it was
     assert all(abs(r) <= math.radians(params.envelope.bank_max_deg) + 1e-4 for r in ra + rb)
     assert err_b < params.orbit.r_d_m
-

@@ -16,6 +16,13 @@
   the commanded climb rate. ArduPlane ignores that command's rate (ArduPilot issue 33846) and
   climbs at its TECS limits; a non-zero param3 barely moves it (measured). ``climb="pitch"``:
   a roll+pitch override (type_mask 196), pitch = asin(climb / v) + ``pitch_trim_rad``.
+- engagement (``engage``: the loop calls it before the first command of every engagement,
+  also after a release, a hand-back or a companion restart): the bank slews from
+  the *measured* bank (ATTITUDE roll) to the commanded one at ``companion.engage_bank_rate_deg_s``
+  at most (:class:`BankSlew`), so the first command is within rate x tick_s of where the
+  aircraft is; once the command is reached, commands pass unchanged. In ``turn="heading"`` the
+  slewed bank sets the turn rate and lateral-acceleration limit. The course-rate integral is
+  held at zero while the slew limits the bank (the aircraft lags the command by design).
 - hold (hand back): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT only) at the orbit centre,
   radius r_d less ArduPlane's measured ~16 m overshoot, counter-clockwise (param4 < 0) like the
   NMPC's orbits; ArduPlane then loiters there on its own in GUIDED.
@@ -28,6 +35,7 @@ import math
 from pymavlink import mavutil
 
 from companion.adapters.base import (
+    BankSlew,
     CommandRefused,
     Envelope,
     MavlinkPort,
@@ -88,6 +96,8 @@ class ArduPlaneAdapter:
         self.pitch_trim_rad = pitch_trim_rad
         self.envelope = Envelope(params.envelope)
         self.loop = TurnRateLoop()
+        self.slew = BankSlew(math.radians(params.companion.engage_bank_rate_deg_s),
+                             params.companion.tick_s)
         self.refused = 0
         self._last_speed: tuple[float, float] | None = None  # value, time
         self._override: tuple[float, float] | None = None  # roll, pitch to re-send
@@ -97,8 +107,10 @@ class ArduPlaneAdapter:
         return mode == self.control_mode
 
     def engage(self, state: VehicleState, now_s: float) -> list[Sent]:
-        """Fresh start in GUIDED: every target is re-sent on the next command."""
+        """Fresh start in GUIDED: every target is re-sent on the next command, and the bank
+        slews from the measured one."""
         self.loop.reset()
+        self.slew.start()
         self._last_speed = None
         self._override = None
         return []
@@ -108,6 +120,7 @@ class ArduPlaneAdapter:
         self._override = None
         self._last_speed = None
         self.loop.reset()
+        self.slew.stop()
 
     def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
         return []  # GUIDED needs no stream before engagement
@@ -129,6 +142,11 @@ class ArduPlaneAdapter:
         w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
         clamped: list[str] = []
         roll = self.envelope.bank(course_rate_to_roll(w_eff, v), clamped)
+        roll, slewed = self.slew.limit(roll, state.bank_rad, now_s)
+        if slewed:
+            clamped.append("bank_slew")  # in the tick log's "clamped" of what is sent
+            self.loop.reset()  # no wind-up while the aircraft lags the slewed bank on purpose
+            roll = self.envelope.bank(roll, clamped)  # the measured bank may be beyond it
         climb = self.envelope.climb(plan_climb_rate(cmd, plan_xyz_t), clamped)
         pitch: float | None = None
         if self.climb == "pitch":
@@ -136,7 +154,7 @@ class ArduPlaneAdapter:
                                         + self.pitch_trim_rad, v, clamped)
         if self.turn == "roll":
             self._override = (roll, pitch if pitch is not None else 0.0)
-            out.append(self._send_override(now_s, clamped))
+            out.append(self._send_override(now_s, clamped, state.bank_rad))
         else:
             w_lim = roll_to_course_rate(roll, v)  # the turn rate the clamped bank allows
             chi_t = wrap_pi_scalar(state.chi_rad + w_lim * self.lookahead_s)
@@ -171,7 +189,8 @@ class ArduPlaneAdapter:
         self._last_speed = (v, now_s)
         return [Sent("change_speed", {"airspeed_m_s": v}, tuple(clamped))]
 
-    def _send_override(self, now_s: float, clamped: list[str]) -> Sent:
+    def _send_override(self, now_s: float, clamped: list[str],
+                       measured_bank_rad: float | None = None) -> Sent:
         assert self._override is not None
         roll, pitch = self._override
         if self.climb != "pitch":
@@ -182,8 +201,10 @@ class ArduPlaneAdapter:
             mask = TYPE_MASK_PITCH_ONLY
         self.port.set_attitude_target(mask, euler_to_quaternion(roll, pitch, 0.0))
         self._last_override_s = now_s
-        return Sent("attitude_override", {"roll_rad": roll, "pitch_rad": pitch,
-                                          "type_mask": float(mask)}, tuple(clamped))
+        values = {"roll_rad": roll, "pitch_rad": pitch, "type_mask": float(mask)}
+        if measured_bank_rad is not None:  # for the log: the command against the aircraft's bank
+            values["bank_measured_rad"] = measured_bank_rad
+        return Sent("attitude_override", values, tuple(clamped))
 
     def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]:
         """Keep the roll override alive between ticks (ArduPlane drops it after 3 s)."""

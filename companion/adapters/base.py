@@ -201,6 +201,56 @@ class TurnRateLoop:
         return w_cmd + self.ki * self._integ
 
 
+class BankSlew:
+    """After an engagement, the bank sent slews from the aircraft's *measured* bank to the
+    commanded one at ``rate_rad_s`` at most, so the first commands of a fresh (or restarted)
+    companion continue from where the aircraft is instead of stepping to a new bank.
+
+    The rule (``limit``): the first command after :meth:`start` is within ``rate * tick_s`` of
+    the measured bank (``tick_s``: the loop period, the time one command stands); each later
+    one within ``rate * dt`` of the one before (dt: the time since it, capped at ``tick_s``).
+    Once a command reaches its target inside that step, slewing ends and commands pass
+    unchanged until the next :meth:`start`. A non-finite measured bank is taken as level (0):
+    the first command then is at most ``rate * tick_s`` from level."""
+
+    def __init__(self, rate_rad_s: float, tick_s: float) -> None:
+        if not (math.isfinite(rate_rad_s) and rate_rad_s > 0 and math.isfinite(tick_s)
+                and tick_s > 0):
+            raise ValueError(f"bank slew rate {rate_rad_s!r} rad/s and tick {tick_s!r} s must "
+                             "be finite and > 0")
+        self.rate_rad_s = rate_rad_s
+        self.tick_s = tick_s
+        self.active = False
+        self._prev: tuple[float, float] | None = None  # bank sent, time
+
+    def start(self) -> None:
+        """An engagement: the next command slews from the measured bank."""
+        self.active = True
+        self._prev = None
+
+    def stop(self) -> None:
+        self.active = False
+        self._prev = None
+
+    def limit(self, target_rad: float, measured_rad: float, now_s: float) -> tuple[float, bool]:
+        """(bank to send, whether the slew limited it). ``target_rad`` must be finite."""
+        if not self.active:
+            return target_rad, False
+        if self._prev is None:
+            prev, dt = (measured_rad if math.isfinite(measured_rad) else 0.0), self.tick_s
+        else:
+            prev, t = self._prev
+            dt = min(max(now_s - t, 0.0), self.tick_s) if math.isfinite(now_s) else 0.0
+        step = self.rate_rad_s * dt
+        out = prev + min(max(target_rad - prev, -step), step)
+        limited = out != target_rad
+        if limited:
+            self._prev = (out, now_s)
+        else:
+            self.stop()
+        return out, limited
+
+
 def plan_climb_rate(cmd: GuidanceCommand,
                     plan_xyz_t: tuple[tuple[float, float, float, float], ...]) -> float:
     """The vertical speed to ask of the autopilot: the plan's mean over its horizon when a
