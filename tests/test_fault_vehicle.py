@@ -186,7 +186,8 @@ def test_companion_killed_and_restarted_mid_flight_picks_up_without_a_jump(param
     true0 = truth.at(t0)
     slewed = sum(1 for _, x in ob if "bank_slew" in x.get("clamped", []))
     steps_a = np.degrees(np.abs(np.diff(ra)))  # the steps of a companion in normal flight
-    print(f"FAULT-RESTART roll command before {math.degrees(ra[-1]):.1f} deg; after: aircraft "
+    print(f"FAULT-RESTART gap {t0 - rows_a[-1]['t']:.1f} s; "
+          f"roll command before {math.degrees(ra[-1]):.1f} deg; after: aircraft "
           f"bank {math.degrees(first['bank_measured_rad']):.1f} deg measured, "
           f"{math.degrees(true0):.1f} deg true, first command {math.degrees(rb[0]):.1f} deg, "
           f"{slewed} slewed commands (companion a, whole run: steps p50 {np.median(steps_a):.1f}, "
