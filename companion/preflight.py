@@ -8,7 +8,10 @@ in words; the board is fit to fly only if every check passes. In order:
 3. solver     the NMPC builds and solves a sample problem (an orbit from the table) within the
               tick budget on this CPU; the measured margin is reported;
 4. autopilot  the autopilot answers with the expected kind, fixed-wing, a supported firmware and
-              the parameters the adapter relies on, in sane ranges (PARAM_REQUEST_READ);
+              the parameters the adapter relies on, in sane ranges (PARAM_REQUEST_READ); with a
+              signing key (``signing_key``, same file rules as ``relay-companion run``) the probe
+              signs what it sends and checks what it hears, and a missing, wrong or unused key
+              is said in so many words;
 5. zenoh      the Zenoh router/peers are reachable.
 """
 
@@ -269,7 +272,7 @@ def param_as_float(msg: Any, kind: str) -> float:
 class _Probe:
     """A short-lived pymavlink connection for the checks (the service must not be running)."""
 
-    def __init__(self, conn_text: str) -> None:
+    def __init__(self, conn_text: str, signing: Any = None) -> None:
         from pymavlink import mavutil
 
         from companion.mavlink_link import COMPANION_COMPONENT, parse_connection
@@ -284,6 +287,15 @@ class _Probe:
         self.spec = spec
         self.m = mavutil.mavlink
         self.conn = mavutil.mavlink_connection(spec.pymavlink_device(), **kwargs)
+        self.signing = signing  # a companion.signing.SigningConfig, or None
+        if signing is not None:
+            from companion.signing import enable_signing
+
+            try:
+                enable_signing(self.conn, signing)
+            except Exception:
+                self.conn.close()
+                raise
         self._hb_at = -math.inf
         self.target = (1, 1)
 
@@ -312,16 +324,26 @@ class _Probe:
 
 
 def check_autopilot(conn_text: str, params: Params | None, expected_kind: str,
-                    timeout_s: float = 10.0) -> Check:
+                    timeout_s: float = 10.0, signing_key: str | Path | None = None,
+                    allow_unsigned: bool = False) -> Check:
+    """``signing_key``: a MAVLink2 signing key file (``companion.signing.load_signing``); the
+    probe then signs and, unless ``allow_unsigned``, refuses unsigned replies, like ``run``."""
     name = "autopilot"
     if params is None:
         return Check(name, SKIP, "needs valid params (the ranges come from the envelope)")
     if expected_kind not in KIND_NAMES:
         return _fail(name, f"--autopilot must be ardupilot or px4, got {expected_kind!r}")
     from companion.mavlink_link import LinkConfigError
+    from companion.signing import SigningError, load_signing
 
+    signing = None
+    if signing_key:
+        try:
+            signing = load_signing(signing_key, require_signed=not allow_unsigned)
+        except SigningError as exc:
+            return _fail(name, f"signing key unusable: {exc}")
     try:
-        probe = _Probe(conn_text)
+        probe = _Probe(conn_text, signing)
     except LinkConfigError as exc:
         return _fail(name, str(exc))
     except Exception as exc:  # port missing, permission denied, address in use
@@ -338,8 +360,16 @@ def _check_autopilot(probe: _Probe, params: Params, expected: str, timeout_s: fl
     hb = probe.wait(lambda x: x.get_type() == "HEARTBEAT" and x.autopilot != m.MAV_AUTOPILOT_INVALID
                     and x.type not in (m.MAV_TYPE_GCS, m.MAV_TYPE_ONBOARD_CONTROLLER), timeout_s)
     if hb is None:
+        trouble = _signing_trouble(probe)
+        if trouble:
+            return _fail(name, f"no autopilot heartbeat accepted on {probe.spec} within "
+                         f"{timeout_s:g} s: {trouble}", **_signing_data(probe))
+        hint = ("; if the autopilot requires MAVLink2 signing, give --signing-key FILE"
+                if probe.signing is None else
+                f"; or a signing key it does not hold: the probe signs with {probe.signing.source}"
+                ", which an autopilot with another key ignores (over UDP it then never answers)")
         return _fail(name, f"no autopilot heartbeat on {probe.spec} within {timeout_s:g} s "
-                     "(wiring, baud rate, SERIALn_PROTOCOL, or the service holding the port?)")
+                     f"(wiring, baud rate, SERIALn_PROTOCOL, or the service holding the port?{hint})")
     sysid, compid = hb.get_srcSystem(), hb.get_srcComponent()
     probe.target = (sysid, compid)
     probe.conn.mav.srcSystem = sysid
@@ -381,8 +411,43 @@ def _check_autopilot(probe: _Probe, params: Params, expected: str, timeout_s: fl
     units = {r.name: r.unit for r in (*ARDUPILOT_RULES, *PX4_RULES)}
     shown = ", ".join(f"{k} {v:g} {units[k]}" for k, v in values.items())
     detail = f"{KIND_NAMES[kind]} fixed-wing system {sysid}, {fw}; {shown or 'no parameters read'}"
-    data = {"kind": kind, "sysid": sysid, "params": values, "firmware": fw}
+    sig = probe.conn.mav.signing
+    if probe.signing is not None and sig.goodsig_count:
+        detail += (f"; MAVLink2 signed ({sig.goodsig_count} signed messages verified, "
+                   f"{sig.reject_count + sig.badsig_count} refused)")
+    elif probe.signing is not None and sig.badsig_count:  # (--signing-allow-unsigned let them in)
+        problems.append(_signing_trouble(probe))
+    elif probe.signing is not None:  # only with --signing-allow-unsigned can this be reached
+        detail += ("; our requests signed, but the autopilot's replies are unsigned (signing is "
+                   "off on it; accepted because of --signing-allow-unsigned)")
+    elif sig.sig_count and problems:
+        problems.insert(0, f"the autopilot signs its messages ({sig.sig_count} signed heard) "
+                        "and ignores unsigned requests: give --signing-key FILE")
+    data = {"kind": kind, "sysid": sysid, "params": values, "firmware": fw,
+            **_signing_data(probe)}
     return Check(name, FAIL if problems else PASS, detail, tuple(problems), data)
+
+
+def _signing_data(probe: _Probe) -> dict[str, Any]:
+    from companion.signing import signing_counters
+
+    if probe.signing is None:
+        return {"signing": False, "signed_heard": int(probe.conn.mav.signing.sig_count)}
+    return {"signing": True, **signing_counters(probe.conn)}
+
+
+def _signing_trouble(probe: _Probe) -> str:
+    """Why nothing was accepted, if signing is the reason (else "")."""
+    sig = probe.conn.mav.signing
+    if probe.signing is None:
+        return ""
+    if sig.badsig_count:
+        return (f"{sig.badsig_count} messages from it failed the signature check: the key in "
+                f"{probe.signing.source} is not the autopilot's (wrong --signing-key)")
+    if sig.reject_count:
+        return (f"{sig.reject_count} unsigned messages from it refused: the autopilot does not "
+                "sign (set the same key on it, or --signing-allow-unsigned while migrating)")
+    return ""
 
 
 def _read_param(probe: _Probe, name: str, timeout_s: float) -> Any:

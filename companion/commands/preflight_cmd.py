@@ -1,5 +1,5 @@
-"""``relay-companion preflight --params P --table T --mavlink CONN [--zenoh-config CFG]
-[--connect E]``: is this board fit to fly? One plain verdict per check, in order; exit 0 only
+"""``relay-companion preflight --params P --table T --mavlink CONN [--signing-key FILE]
+[--zenoh-config CFG] [--connect E]``: is this board fit to fly? One plain verdict per check, in order; exit 0 only
 if every check passes (1 if any fails, 2 for a usage error).
 
 Defaults come from the service's environment file, so on the board (service stopped: the
@@ -37,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    choices=["ardupilot", "px4"], help="expected firmware ($RELAY_AUTOPILOT; default ardupilot)")
     p.add_argument("--map-hash", default=env("RELAY_MAP_HASH") or None,
                    help="map hash the table must be built for ($RELAY_MAP_HASH)")
+    p.add_argument("--signing-key", default=env("RELAY_SIGNING_KEY") or None, metavar="FILE",
+                   help="MAVLink2 signing key file, as for 'run' (mode 0600: 64 hex digits, 32 raw "
+                        "bytes or a MAVProxy passphrase); needed when the autopilot requires "
+                        "signing ($RELAY_SIGNING_KEY)")
+    p.add_argument("--signing-allow-unsigned", action="store_true",
+                   help="with --signing-key: still accept unsigned replies")
     p.add_argument("--mavlink-timeout-s", type=float, default=10.0, help="wait this long for the autopilot")
     p.add_argument("--zenoh-timeout-s", type=float, default=5.0, help="wait this long for a Zenoh peer")
     p.add_argument("--solver-ticks", type=int, default=20, help="sample ticks to time (default 20)")
@@ -57,6 +63,10 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"relay-companion preflight: {', '.join(missing)} required (or set the RELAY_* "
               "variables of /etc/convoy-relay/companion.env)", file=sys.stderr)
+        return 2
+    if args.signing_allow_unsigned and not args.signing_key:
+        print("relay-companion preflight: --signing-allow-unsigned needs --signing-key FILE",
+              file=sys.stderr)
         return 2
     if args.solver_ticks < 1:
         print("relay-companion preflight: --solver-ticks must be >= 1", file=sys.stderr)
@@ -81,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if table is not None:
             table.close()
-    emit(check_autopilot(args.mavlink, params, args.autopilot, args.mavlink_timeout_s))
+    emit(check_autopilot(args.mavlink, params, args.autopilot, args.mavlink_timeout_s,
+                         signing_key=args.signing_key,
+                         allow_unsigned=args.signing_allow_unsigned))
     emit(check_zenoh(options_from_args(args), params.mission.name if params else None,
                      args.zenoh_timeout_s))
     bad = [c.name for c in results if c.verdict != PASS]
