@@ -1,21 +1,30 @@
 """Soak: a long mission in faster-than-real-time SITL (two hours of simulator time; ten
 minutes with --quick). One ArduPlane emulator (JSBSim) paced at ``SPEEDUP`` x real time,
-the real companion loop (LVFG guidance, the real adapter, MavlinkLink over UDP on
-127.0.0.1, a real orbit table) on telemetry time, a convoy circling the table's middle.
-Optionally through the lossy relay with loss, latency and periodic outages (``FAULTS``).
+the real companion loop (the NMPC with its generated C code by default, LVFG for the
+approach and every fallback, as ``relay-companion run``; or LVFG alone), the real adapter,
+MavlinkLink over UDP on 127.0.0.1, a real orbit table, on telemetry time, with a convoy
+circling the table's middle.
 
 Measured: resident memory after warm-up and at the end (growth %), ticks vs the number
 expected from simulator time, the tick log (every tick number present, in order), the
 companion's wall-clock cost per tick against the 0.5 s deadline (a miss = cost above
 tick_s; nothing is injected, so any miss counts), the loop's own overrun/missed-tick
-counters (on simulator time: at SPEEDUP x a wall hiccup of d s is d*SPEEDUP sim s).
+counters (on simulator time: at SPEEDUP x a wall hiccup of d s is d*SPEEDUP sim s), and,
+for every missed tick, who was late: a monitor samples the world's simulator clock against
+wall time, so a tick missed because the world thread stalled and then caught up (sim time
+running faster than SPEEDUP for a moment) is told from one where the companion itself was
+late (its tick cost, or waking late).
 
-Run: ``.venv/bin/python -m sim.bench soak`` (or ``--quick``).
+Run: ``.venv/bin/python -m sim.bench soak`` (or ``--quick``): NMPC at 10x. Options (this
+module's own entry point): ``.venv/bin/python -m sim.bench.bench_soak --guidance lvfg
+--speedup 20 [--quick] [--sim-s 600] [--out FILE.json]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import gc
+import itertools
 import json
 import math
 import resource
@@ -32,16 +41,19 @@ from companion import messages as m
 from companion.adapters import make_adapter
 from companion.clock import ExternalClock
 from companion.frames import GeoOrigin
+from companion.guidance import Guidance
 from companion.loop import Companion
 from companion.lvfg import Lvfg
 from companion.mavlink_link import MavlinkLink, parse_connection
+from companion.nmpc import Nmpc
 from companion.orbit_table import GridSpec, OrbitTable, write_table
-from companion.params import load_default_params
+from companion.params import Params, load_default_params
 from companion.zenoh_link import Received
 from sim.autopilot.core import DEFAULT_HOME, VehicleConfig
 from sim.world import World
 
-SPEEDUP = 20.0
+SPEEDUP = 10.0  # 2 h of simulator time in 12 min: what this shared 2-core box carries
+GUIDANCE = ("nmpc", "lvfg")
 TICK_DEADLINE_S = 0.5
 
 
@@ -95,32 +107,115 @@ class _Bus:
         return {}
 
 
-def run(quick: bool) -> dict[str, Any]:
-    sim_s = 600.0 if quick else 7200.0
+class _WorldPace:
+    """Samples (wall, simulator time) of the world every ``period_s`` of wall time."""
+
+    def __init__(self, world: World, period_s: float = 0.005) -> None:
+        self.world = world
+        self.period_s = period_s
+        self.wall: list[float] = []
+        self.sim: list[float] = []
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, name="soak-pace", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.wall.append(time.monotonic())
+            self.sim.append(self.world.t_s)
+            time.sleep(self.period_s)
+
+    def start(self) -> None:
+        self._th.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._th.join(timeout=5)
+
+    def around(self, t_sim: float, before_s: float, after_s: float) -> dict[str, float]:
+        """The world's pace in a window of simulator time: the longest wall gap with the sim
+        clock standing still (a world stall) and the fastest sim/wall rate over 0.1 s wall
+        (a catch-up burst), in that window."""
+        sim = np.asarray(self.sim)
+        wall = np.asarray(self.wall)
+        i0, i1 = np.searchsorted(sim, [t_sim - before_s, t_sim + after_s])
+        i1 = min(max(i1, i0 + 2), len(sim))
+        s, w = sim[i0:i1], wall[i0:i1]
+        if len(s) < 2:
+            return {"world_stall_wall_ms": math.nan, "world_peak_rate_x": math.nan}
+        still = np.diff(s) <= 0
+        stall = 0.0
+        run = 0.0
+        for dw, st in zip(np.diff(w), still, strict=True):
+            run = run + dw if st else 0.0
+            stall = max(stall, run)
+        j = np.searchsorted(w, w + 0.1)
+        ok = j < len(w)
+        rate = (s[j[ok]] - s[ok]) / np.maximum(w[j[ok]] - w[ok], 1e-9) if ok.any() else [0.0]
+        return {"world_stall_wall_ms": 1e3 * stall, "world_peak_rate_x": float(np.max(rate))}
+
+
+def _guidance(kind: str, params: Params) -> tuple[Guidance, str]:
+    if kind == "nmpc":
+        g = Nmpc(params)
+        return g, f"NMPC ({g.solver_name}, {g.backend})"
+    if kind == "lvfg":
+        return Lvfg(params), "LVFG"
+    raise ValueError(f"guidance {kind!r} must be one of {GUIDANCE}")
+
+
+def _missed(lines: list[dict[str, Any]], tick_s: float, speedup: float,
+            pace: _WorldPace) -> list[dict[str, Any]]:
+    """Every gap in the tick log's times (a tick the loop skipped), with who was late."""
+    out = []
+    for a, b in itertools.pairwise(lines):
+        gap = b["t"] - a["t"]
+        if gap < 1.5 * tick_s:
+            continue
+        cost_ms = float(a.get("cost_ms") or 0.0)
+        w = pace.around(a["t"], 0.5, gap + 0.5)
+        # the tick before the gap took this much simulator time; at the nominal pace its wall
+        # cost would have lasted cost * speedup of it
+        elapsed_sim = float(a["elapsed_s"])
+        who = ("companion (tick cost)" if cost_ms * 1e-3 * speedup >= tick_s
+               else "world (stall, then catch-up)" if w["world_peak_rate_x"] > 1.5 * speedup
+               else "companion (woke late)")
+        out.append({"t_s": a["t"], "gap_s": round(gap, 3), "missed": round(gap / tick_s) - 1,
+                    "tick_cost_ms": cost_ms, "tick_elapsed_sim_s": elapsed_sim,
+                    **{k: round(v, 1) for k, v in w.items()}, "who": who})
+    return out
+
+
+def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
+        sim_s: float | None = None) -> dict[str, Any]:
+    sim_s = sim_s if sim_s is not None else (600.0 if quick else 7200.0)
     params = load_default_params()
     origin = GeoOrigin(*DEFAULT_HOME)
     tmp = Path(tempfile.mkdtemp(prefix="soak-"))
     _table(tmp / "soak.table", origin)
     log_path = tmp / "ticks.jsonl"
     cfg = VehicleConfig(personality="ardupilot", udp_port=0, tcp_port=-1, start="air",
-                        start_alt_m=100.0, boot_delay_s=0.0)
+                        start_alt_m=100.0, boot_delay_s=0.0,
+                        params={"ROLL_LIMIT_DEG": params.envelope.bank_max_deg + 5.0})
     stop = threading.Event()
     costs: list[float] = []
-    with World([cfg], speedup=SPEEDUP) as w, OrbitTable.load(tmp / "soak.table") as orbits, \
+    law, law_name = _guidance(guidance, params)
+    with World([cfg], speedup=speedup) as w, OrbitTable.load(tmp / "soak.table") as orbits, \
             log_path.open("w") as log_file:
         sv = w.vehicles[0]
         clock = ExternalClock(wall_timeout_s=1.0)
         link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{sv.udp_port}"), clock=clock,
                            origin=origin, on_time=clock.set, use_telemetry_time=True,
                            timeout_s=params.companion.mavlink_timeout_s)
+        pace = _WorldPace(w)
         with link:
             link.start()
             w.start()
+            pace.start()
             t_wall = time.monotonic()
             while link.state() is None and time.monotonic() - t_wall < 30:
                 time.sleep(0.05)
             bus = _Bus()
-            comp = Companion(params, uav_id="uav1", orbits=orbits, guidance=Lvfg(params),
+            comp = Companion(params, uav_id="uav1", orbits=orbits, guidance=law,
                              fallback=Lvfg(params), link=link, clock=clock, bus=bus,
                              log_file=log_file, expect_pair=False, cost_timer=time.perf_counter,
                              make_adapter=lambda k: make_adapter(k, link, params, origin))
@@ -160,6 +255,7 @@ def run(quick: bool) -> dict[str, Any]:
             stop.set()
             for th in threads:
                 th.join(timeout=5)
+            pace.stop()
             w.stop()
             costs = list(comp.counters.tick_cost_s)
             ticks = comp.counters.ticks
@@ -170,14 +266,31 @@ def run(quick: bool) -> dict[str, Any]:
     sim_done = samples[-1][0] if samples else 0.0
     expected = sim_done / params.companion.tick_s
     states: dict[str, int] = {}
+    laws: dict[str, int] = {}
     for r in lines:
         states[r["state"]] = states.get(r["state"], 0) + 1
+        if "guidance" in r:
+            laws[r["guidance"]] = laws.get(r["guidance"], 0) + 1
+    solve = [r["solve_ms"] for r in lines if r.get("guidance") in ("ok", "suboptimal")]
+    r_d = params.orbit.r_d_m
+    orb_err = [abs(math.hypot(r["uav"][0] - r["orbit0"][0], r["uav"][1] - r["orbit0"][1]) - r_d)
+               for r in lines if r["state"] == "engaged" and "uav" in r and "orbit0" in r]
+    err_txt = (f"{statistics.median(orb_err):.1f} / {float(np.percentile(orb_err, 90)):.1f}"
+               if orb_err else "n/a")
     misses = sum(1 for x in costs if x > TICK_DEADLINE_S)
     p50 = statistics.median(costs) * 1e3 if costs else math.nan
     p99 = float(np.percentile(costs, 99)) * 1e3 if costs else math.nan
+    cmax = max(costs) * 1e3 if costs else math.nan
     growth = 100.0 * (rss1 - rss0) / rss0
+    gaps = _missed(lines, params.companion.tick_s, speedup, pace)
+    who: dict[str, int] = {}
+    for g in gaps:
+        who[g["who"]] = who.get(g["who"], 0) + g["missed"]
+    solve_txt = (f"{statistics.median(solve):.2f} / {float(np.percentile(solve, 99)):.2f}"
+                 if solve else "n/a")
     return {
         "table": [
+            ["guidance / speedup", f"{law_name} / {speedup:g}x", ""],
             ["simulated time", round(sim_done, 1), "s"],
             ["wall time after warm-up", round(wall, 1), "s"],
             ["pace after warm-up", round((sim_done - (t_warm - t_start)) / max(wall, 1e-9), 2),
@@ -186,13 +299,48 @@ def run(quick: bool) -> dict[str, Any]:
             ["tick log complete (every tick, in order)", "yes" if complete else "NO", ""],
             ["RSS after warm-up / at end", f"{rss0:.1f} / {rss1:.1f}", "MB"],
             ["RSS growth", round(growth, 2), "%"],
-            ["tick cost p50 / p99 (wall)", f"{p50:.2f} / {p99:.2f}", "ms"],
+            ["tick cost p50 / p99 / max (wall)", f"{p50:.2f} / {p99:.2f} / {cmax:.1f}", "ms"],
+            ["NMPC solve p50 / p99 (wall, in the tick)", solve_txt, "ms"],
+            ["orbit error p50 / p90 (engaged ticks, moving convoy)", err_txt, "m"],
             ["deadline misses (cost > 0.5 s)", misses, ""],
             ["loop overruns / missed ticks (sim clock)", f"{c.overruns} / {c.missed_ticks}",
              ""],
+            ["missed ticks by cause", json.dumps(who) if who else "none", ""],
             ["states (ticks)", json.dumps(states), ""],
+            ["guidance (commanded ticks)", json.dumps(laws), ""],
             ["commands sent / refused", f"{c.commands} / {c.refused}", ""],
         ],
+        "missed_detail": gaps,
         "rss_samples": samples[:: max(1, len(samples) // 50)],
         "tick0_after_warmup": tick0,
+        "guidance": guidance,
+        "speedup": speedup,
     }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim.bench.bench_soak",
+                                 description="the soak with a choice of guidance and pace")
+    ap.add_argument("--guidance", choices=GUIDANCE, default="nmpc")
+    ap.add_argument("--speedup", type=float, default=SPEEDUP,
+                    help=f"simulator pace, x real time (default {SPEEDUP:g})")
+    ap.add_argument("--quick", action="store_true", help="ten minutes of simulator time")
+    ap.add_argument("--sim-s", type=float, default=None, help="simulator seconds (overrides)")
+    ap.add_argument("--out", default=None, help="also write the result as JSON here")
+    args = ap.parse_args(argv)
+    if not (args.speedup > 0 and math.isfinite(args.speedup)):
+        ap.error("--speedup must be a positive number")
+    if args.sim_s is not None and not args.sim_s > 0:
+        ap.error("--sim-s must be positive")
+    res = run(args.quick, guidance=args.guidance, speedup=args.speedup, sim_s=args.sim_s)
+    for row in res["table"]:
+        print("  ".join(str(v) for v in row), flush=True)
+    for g in res["missed_detail"]:
+        print("missed:", json.dumps(g))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
