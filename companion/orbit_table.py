@@ -39,8 +39,7 @@ import mmap
 import os
 import struct
 import zlib
-from array import array
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -60,10 +59,40 @@ _MAX_HEADER = 64 * 1024 * 1024
 _DEFAULT_TILE_CELLS = 64
 _SCALAR_MAX = 12
 _UNPACK4 = struct.Struct("<4f").unpack_from
+_PACK = [struct.Struct(f"={4 * n}d").pack for n in range(_SCALAR_MAX + 1)]
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+
+_MakeLookup = Callable[[FloatArray, FloatArray, FloatArray, BoolArray], OrbitLookup]
+
+
+def _lookup_maker() -> _MakeLookup:
+    """A constructor of :class:`OrbitLookup` that skips the frozen dataclass's ``__init__``
+    (four ``object.__setattr__`` calls, ~0.5 us of a ~8 us lookup) by setting the slots
+    directly. Falls back to the plain constructor if OrbitLookup ever gains a
+    ``__post_init__`` or loses its slots."""
+    names = ("centre_xy_m", "height_m", "std_m", "valid")
+    slots = getattr(OrbitLookup, "__slots__", ())
+    if hasattr(OrbitLookup, "__post_init__") or tuple(slots) != names:
+        return OrbitLookup
+    new = object.__new__
+    set_c, set_h, set_s, set_v = (OrbitLookup.__dict__[f].__set__ for f in names)
+
+    def make(c: FloatArray, h: FloatArray, s: FloatArray, v: BoolArray) -> OrbitLookup:
+        o: OrbitLookup = new(OrbitLookup)
+        set_c(o, c)
+        set_h(o, h)
+        set_s(o, s)
+        set_v(o, v)
+        return o
+
+    return make
+
+
+_new_lookup = _lookup_maker()
 
 
 class TableError(ValueError):
@@ -458,23 +487,29 @@ class OrbitTable:
         return OrbitLookup(centre, height, std, self._mask.take(flat, mode="clip"))
 
     def _lookup_scalar(self, xy: FloatArray) -> OrbitLookup:
+        # Plain Python on the mapped bytes: per position two multiply-adds, one bounds test,
+        # two list look-ups and one 16-byte unpack (math.floor, not int(): 3x cheaper call).
         inv, sx, sy, hx, hy = self._inv, self._shift_x, self._shift_y, self._hi_x, self._hi_y
         k, col, row, buf = self.height_inflate_std, self._col_b, self._row_b, self._buf
+        unpack, floor, nan4 = _UNPACK4, math.floor, _NAN4
         out: list[float] = []
         for x, y in xy.tolist():
             gx = x * inv - sx
             gy = y * inv - sy
             if 1.0 <= gx < hx and 1.0 <= gy < hy:  # False for NaN
                 # masked records are all NaN (checked at load), so they come out NaN
-                dx, dy, h, s = _UNPACK4(buf, col[int(gx)] + row[int(gy)])
+                dx, dy, h, s = unpack(buf, col[floor(gx)] + row[floor(gy)])
                 out += (x + dx, y + dy, h + s * k, s)
             else:
-                out += _NAN4
-        # an ndarray over array('d'): cheaper than np.array(list) for a few dozen floats
-        a: FloatArray = np.ndarray((len(out) // 4, 4), np.float64, array("d", out))
-        std = a[:, 3]
+                out += nan4
+        n = len(out) >> 2
+        # one struct pack into a fresh (writable) buffer: cheaper than array('d', list) or
+        # np.array(list) for a few dozen floats
+        a: FloatArray = np.ndarray((n, 4), np.float64, bytearray(_PACK[n](*out)))
+        at = a.T  # integer rows of the transpose: cheaper views than a[:, 2]
+        std = at[3]
         valid: BoolArray = std == std  # std is NaN exactly where invalid
-        return OrbitLookup(a[:, :2], a[:, 2], std, valid)
+        return _new_lookup(a[:, :2], at[2], std, valid)
 
     def lookup_raw(self, xy_m: NDArray[np.float64]) -> tuple[FloatArray, BoolArray, FloatArray]:
         """(records (N, 4) as stored: dx, dy, height mean, height std; valid (N,); the node

@@ -132,6 +132,69 @@ def test_scalar_and_vector_paths_identical(table_path):
         assert 0 < big.valid.sum() < 500
 
 
+def _edge_queries(grid: GridSpec, valid, rng) -> tuple[np.ndarray, list[bool]]:
+    """Grid edges (exactly and just beyond half a step), masked and valid nodes, NaN/inf,
+    then random positions around the grid; with the expected validity of the first rows."""
+    st, ox, oy = grid.step_m, grid.origin_x_m, grid.origin_y_m
+    xm, ym = ox + (grid.nx - 1) * st, oy + (grid.ny - 1) * st
+    i = next(r for r in range(grid.ny) if valid[r, 0] and valid[r, -1])  # both ends valid
+    j = next(c for c in range(grid.nx) if valid[0, c] and valid[-1, c])
+    y, x = oy + i * st, ox + j * st
+    mi, mj = np.argwhere(~valid)[0]
+    vi, vj = np.argwhere(valid)[0]
+    eps = 1e-9
+    rows = [
+        ([ox - 0.5 * st, y], True), ([ox - 0.5 * st - eps, y], False),
+        ([xm + 0.5 * st - eps, y], True), ([xm + 0.5 * st + eps, y], False),
+        ([xm + 0.75 * st, y], False), ([x, oy - 0.5 * st + eps], True),
+        ([x, oy - 0.5 * st - eps], False), ([x, ym + 0.5 * st - eps], True),
+        ([x, ym + 0.99 * st], False), ([ox - 3 * st, y], False),
+        ([xm + 40 * st, ym + 40 * st], False), ([ox + mj * st, oy + mi * st], False),
+        ([ox + vj * st + 0.49 * st, oy + vi * st - 0.49 * st], True),
+        ([np.nan, y], False), ([x, np.inf], False), ([-np.inf, np.nan], False),
+        ([1e308, -1e308], False),
+    ]
+    lo, hi = np.array([ox, oy]) - 2 * st, np.array([xm, ym]) + 2 * st
+    q = np.concatenate([np.array([p for p, _ in rows]), rng.uniform(lo, hi, (200, 2))])
+    return q, [ok for _, ok in rows]
+
+
+def test_small_n_path_equals_vectorised_path_everywhere(table_path, grid):
+    valid = _fields(grid)[3]
+    rng = np.random.default_rng(5)
+    q, want = _edge_queries(grid, valid, rng)
+    with OrbitTable.load(table_path) as t:
+        # every position alone, and random mixes of every size the small-N path takes
+        batches = [q[i : i + 1] for i in range(len(q))]
+        batches += [q[rng.choice(len(q), n)] for n in range(13) for _ in range(20)]
+        for xy in batches:
+            a, b = t._lookup_scalar(xy), t._lookup_vec(xy)
+            assert type(a) is type(b)
+            for u, v in zip((a.centre_xy_m, a.height_m, a.std_m, a.valid),
+                            (b.centre_xy_m, b.height_m, b.std_m, b.valid)):
+                assert u.shape == v.shape and u.dtype == v.dtype
+                assert np.array_equal(u, v, equal_nan=True)
+                assert u.flags.writeable  # callers may patch stages in place
+            assert np.isfinite(a.height_m[a.valid]).all()
+            assert np.isnan(a.height_m[~a.valid]).all()
+        # half a step out is still the edge node; anything beyond is invalid (both paths)
+        assert t.lookup(q[: len(want)]).valid.tolist() == want
+        assert t._lookup_vec(q[: len(want)]).valid.tolist() == want
+
+
+def test_fast_lookup_constructor_matches_the_dataclass():
+    from companion.datatypes import OrbitLookup
+    from companion.orbit_table import _lookup_maker
+
+    make = _lookup_maker()
+    c, h, s, v = np.zeros((2, 2)), np.ones(2), np.full(2, 0.5), np.array([True, False])
+    got, want = make(c, h, s, v), OrbitLookup(c, h, s, v)
+    assert type(got) is OrbitLookup
+    assert all(getattr(got, f) is getattr(want, f) for f in OrbitLookup.__slots__)
+    with pytest.raises(AttributeError):  # still frozen
+        got.height_m = h  # type: ignore[misc]
+
+
 def test_lookup_shapes(table_path):
     with OrbitTable.load(table_path) as t:
         assert t.lookup(np.array([0.0, 40.0])).valid.shape == (1,)

@@ -5,17 +5,28 @@
 ``lookup`` for N = 1, 6 (the NMPC horizon) and 1000 positions, and runs the fidelity check
 on 1000 held-out positions. ``--quick`` uses a 240 m x 240 m sub-area and 200 positions.
 Tables are written under ``build/bench/`` (caches, never committed).
+
+``python -m sim.bench.bench_tables --lookup [TABLE]`` times only the lookup on an existing
+table (default: the benchmark's own, ``build/bench/tables_default.tbl``), interleaving the
+current code with the previous small-N path (kept below as ``_lookup_before``) in the same
+run, so the ratio holds on a noisy box.
 """
 
 from __future__ import annotations
 
+import argparse
+import math
 import statistics
+import struct
 import timeit
+from array import array
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from companion.datatypes import OrbitLookup
 from companion.orbit_table import OrbitTable
 from companion.params import load_default_params
 
@@ -30,12 +41,69 @@ def _cpu_s() -> float:
     return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
-def _lookup_us(table: OrbitTable, n: int, rng: np.random.Generator) -> float:
+_UNPACK4 = struct.Struct("<4f").unpack_from
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
+def _lookup_before(table: OrbitTable, xy_m: Any) -> OrbitLookup:
+    """``OrbitTable.lookup`` for <= 12 positions as it was before commit "tables: faster
+    small-N lookup" (int() indices, array('d') output, the dataclass constructor): the
+    reference the lookup benchmark quotes its ratio against."""
+    xy = np.asarray(xy_m, dtype=np.float64)
+    if xy.shape != (len(xy), 2):
+        xy = xy.reshape(-1, 2)
+    t: Any = table
+    inv, sx, sy, hx, hy = t._inv, t._shift_x, t._shift_y, t._hi_x, t._hi_y
+    k, col, row, buf = t.height_inflate_std, t._col_b, t._row_b, t._buf
+    out: list[float] = []
+    for x, y in xy.tolist():
+        gx = x * inv - sx
+        gy = y * inv - sy
+        if 1.0 <= gx < hx and 1.0 <= gy < hy:
+            dx, dy, h, s = _UNPACK4(buf, col[int(gx)] + row[int(gy)])
+            out += (x + dx, y + dy, h + s * k, s)
+        else:
+            out += _NAN4
+    a = np.ndarray((len(out) // 4, 4), np.float64, array("d", out))
+    std = a[:, 3]
+    return OrbitLookup(a[:, :2], a[:, 2], std, std == std)
+
+
+def _queries(table: OrbitTable, n: int, rng: np.random.Generator) -> Any:
     b = table.bounds_m
-    q = rng.uniform(b[:2], b[2:], (n, 2))
+    return rng.uniform(b[:2], b[2:], (n, 2))
+
+
+def _lookup_us(table: OrbitTable, n: int, rng: np.random.Generator) -> float:
+    q = _queries(table, n, rng)
     number = max(20, 20000 // n)
     runs = timeit.repeat(lambda: table.lookup(q), number=number, repeat=15)
     return statistics.median(runs) / number * 1e6
+
+
+def lookup_compare(table: OrbitTable, sizes: tuple[int, ...] = (1, 6, 7, 12),
+                   rounds: int = 15, seed: int = 0) -> dict[int, tuple[float, float]]:
+    """Median us per call of (current lookup, previous small-N path) for each N, the two
+    timed in alternation (``rounds`` x ``20000 // N`` calls each) so load hits both alike."""
+    rng = np.random.default_rng(seed)
+    res: dict[int, tuple[float, float]] = {}
+    for n in sizes:
+        q = _queries(table, n, rng)
+        number = max(20, 20000 // n)
+        new_t: list[float] = []
+        old_t: list[float] = []
+        now = timeit.Timer(partial(table.lookup, q))
+        before = timeit.Timer(partial(_lookup_before, table, q))
+        for _ in range(rounds):
+            new_t.append(now.timeit(number))
+            old_t.append(before.timeit(number))
+        res[n] = (statistics.median(new_t) / number * 1e6, statistics.median(old_t) / number * 1e6)
+    return res
+
+
+def _compare_rows(cmp: dict[int, tuple[float, float]]) -> list[list[Any]]:
+    return [[f"lookup N={n}: now / before (same run)", f"{a:.2f} / {b:.2f} (x{b / a:.2f})",
+             "us/call"] for n, (a, b) in cmp.items()]
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -56,6 +124,7 @@ def run(quick: bool) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     with OrbitTable.load(OUT, umap.map_hash) as table:
         us = {n: _lookup_us(table, n, rng) for n in (1, 6, 1000)}
+        cmp = lookup_compare(table, (6, 7))
         fid = check_table(table, umap, params, n=200 if quick else 1000, seed=7)
     f = fid.figures
     where = "sub-area 240x240 m" if quick else "whole map 1060x650 m"
@@ -71,6 +140,7 @@ def run(quick: bool) -> dict[str, Any]:
         ["lookup N=1 (median)", round(us[1], 2), "us/call"],
         ["lookup N=6 (median)", round(us[6], 2), "us/call"],
         ["lookup N=1000 (median)", round(us[1000], 1), "us/call"],
+        *_compare_rows(cmp),
         ["height RMSE / p95 (GP mean)", f"{f['height_rmse_m']:.2f} / {f['height_p95_m']:.2f}", "m"],
         ["centre RMSE / p95", f"{f['centre_rmse_m']:.2f} / {f['centre_p95_m']:.2f}", "m"],
         [f"truly feasible (k={f['height_inflate_std']:g})", round(f["feasible_fraction"], 4), ""],
@@ -79,4 +149,26 @@ def run(quick: bool) -> dict[str, Any]:
         ["coverage / false valid", f"{f['coverage']:.4f} / {f['false_valid']}", ""],
     ]
     return {"table": rows, "build": rep.as_dict(), "build_cpu_s": cpu, "lookup_us": us,
-            "fidelity": f}
+            "lookup_now_before_us": cmp, "fidelity": f}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim.bench.bench_tables")
+    ap.add_argument("--lookup", nargs="?", const=str(OUT), metavar="TABLE",
+                    help="time only the lookup on an existing table (default: %(const)s)")
+    ap.add_argument("--rounds", type=int, default=15, help="timing rounds per size")
+    args = ap.parse_args(argv)
+    if args.lookup is None:
+        ap.error("give --lookup [TABLE] (the full benchmark runs as 'python -m sim.bench tables')")
+    with OrbitTable.load(args.lookup) as table:
+        cmp = lookup_compare(table, (1, 6, 7, 12), rounds=args.rounds)
+        vec = {n: _lookup_us(table, n, np.random.default_rng(1)) for n in (13, 24, 1000)}
+    for row in _compare_rows(cmp):
+        print("  ".join(str(c) for c in row))
+    for n, us in vec.items():
+        print(f"lookup N={n} (vectorised path)  {us:.2f}  us/call")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
