@@ -17,7 +17,8 @@
 then switches the world to ``speedup`` x real time, prints progress (simulator time, each
 UAV's companion state, orbit error, out-of-communication samples so far from ground truth)
 and, at the end of the case, stops every child (SIGINT, SIGTERM, SIGKILL, in that order;
-also on Ctrl-C or a failure) and hands the logs to :mod:`sim.report`.
+also on Ctrl-C or a failure) and hands the logs to :mod:`sim.report`. ``MissionConfig.faults``
+kills and restarts children mid-mission (:mod:`sim.mission_faults`).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import numpy as np
 from companion import messages as m
 from companion.frames import course_to_heading_deg
 from companion.params import Params, load_params
+from sim.mission_faults import FaultError, FaultRunner, KillRestart, check_schedule, parse_fault
 from sim.mission_link import OperatorLink
 from sim.mission_procs import Children, MissionError, free_port, log_match, script, wait_for
 from sim.mission_truth import TruthTail
@@ -72,6 +74,7 @@ class MissionConfig:
     # the world's pace until every process is up: slow, so that the few wall seconds the
     # processes take to start cost little simulator time
     startup_speedup: float = 0.5  # (the companions tick on wall time below ~0.3x)
+    faults: tuple[KillRestart, ...] = ()  # processes killed and restarted (sim.mission_faults)
 
 
 @dataclass(slots=True)
@@ -91,6 +94,7 @@ class MissionRun:
     wall_s: float = 0.0
     sim_rate: float = 0.0
     summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    faults: dict[str, Any] = field(default_factory=dict)  # FaultRunner.record()
 
 
 class Hub:
@@ -267,6 +271,10 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
     umap = load_default_map()
     route = load_case_route(cfg.case)
     dur = float(cfg.duration_s if cfg.duration_s is not None else route.duration_s)
+    try:
+        check_schedule(cfg.faults, dur)
+    except FaultError as exc:
+        raise MissionError(str(exc)) from None
     if umap.origin is None:
         raise MissionError("the default map has no WGS84 origin; the vehicles need one")
     try:
@@ -411,6 +419,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             kids.send(world, f"go {pace}")
             _say(cfg, f"convoy {cfg.case} starts at sim t={t0:.1f} s; running {dur:.0f} s at "
                       f"{pace} x real time ({cfg.guidance}, {cfg.personality})")
+            faults = FaultRunner(cfg.faults, kids, hub, t0, pace, lambda s: kids.send(world, s),
+                                 lambda s: _say(cfg, s), tuple(n for n, _ in FOLLOWERS))
             if on_ready is not None:
                 on_ready(run)
             wall_run0 = time.monotonic()
@@ -420,6 +430,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             shot: Any = None
             shot_at = t0 + (cfg.shot_at_s if cfg.shot_at_s is not None else 0.6 * dur)
             while hub.sim_t < t0 + dur + 0.5:
+                faults.poll(hub.sim_t)
                 kids.check()
                 truth.poll()
                 if (cfg.monitor_shot is not None and shot is None and run.monitor_url
@@ -442,6 +453,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                     _say(cfg, _progress_line(hub, truth, t0, dur, wall_run0, sim_run0))
                 time.sleep(0.05)
             run.sim_rate = (hub.sim_t - sim_run0) / max(time.monotonic() - wall_run0, 1e-6)
+            run.faults = faults.record()
             if shot is not None and shot is not False:
                 shot.join()
                 if shot.error:
@@ -483,7 +495,7 @@ def save_run(run: MissionRun) -> None:
            "tlogs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.tlogs.items()},
            "monitor_url": run.monitor_url,
            "relay_point": run.relay_point, "statuses": run.statuses, "wall_s": run.wall_s,
-           "sim_rate": run.sim_rate, "summaries": run.summaries}
+           "sim_rate": run.sim_rate, "summaries": run.summaries, "faults": run.faults}
     (cfg.out_dir / "run.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
 
@@ -503,6 +515,7 @@ def load_run(out_dir: Path) -> MissionRun:
     c["gcs_xyz"] = tuple(c["gcs_xyz"])
     c["extra_companion_args"] = tuple(c.get("extra_companion_args", ()))
     c["overrides"] = tuple(c.get("overrides", ()))
+    c["faults"] = tuple(parse_fault(f) for f in c.get("faults", ()))
     cfg = MissionConfig(**c)
     from companion.params import default_params_path
 
@@ -522,7 +535,7 @@ def load_run(out_dir: Path) -> MissionRun:
                       relay_point=doc.get("relay_point"), statuses=doc.get("statuses", {}),
                       wall_s=float(doc.get("wall_s", 0.0)),
                       sim_rate=float(doc.get("sim_rate", 0.0)),
-                      summaries=doc.get("summaries", {}))
+                      summaries=doc.get("summaries", {}), faults=doc.get("faults", {}))
 
 
 def with_case(cfg: MissionConfig, case: str, guidance: str, out_dir: Path) -> MissionConfig:

@@ -85,9 +85,10 @@ class Children:
         self.stop_all()
 
     def start(self, name: str, argv: Sequence[str], *, critical: bool = True,
-              stdin: bool = False) -> Child:
+              stdin: bool = False, append: bool = False) -> Child:
         log_path = self.log_dir / f"{name}.log"
-        log_file = log_path.open("wb")  # a run again in the same folder: fresh logs, no stale READY
+        # a run again in the same folder: fresh logs, no stale READY (a restart appends)
+        log_file = log_path.open("ab" if append else "wb")
         log_file.write(f"$ {' '.join(argv)}\n".encode())
         log_file.flush()
         try:
@@ -109,6 +110,27 @@ class Children:
                for c in self.children]
         with contextlib.suppress(OSError):
             (self.log_dir / "processes.json").write_text(json.dumps(doc, indent=1) + "\n")
+
+    def kill(self, child: Child) -> int | None:
+        """SIGKILL to the child's process group, as a crash looks; it is no longer critical
+        (its death does not end the mission). Returns its exit code (-9)."""
+        child.critical = False
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(child.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.proc.wait(5.0)
+        with contextlib.suppress(OSError):
+            child.log_file.close()
+        return child.proc.poll()
+
+    def restart(self, child: Child) -> Child:
+        """The same command line again, in ``child``'s place (its log file continues)."""
+        new = self.start(child.name, child.argv, stdin=child.proc.stdin is not None,
+                         append=True)
+        self.children.remove(new)
+        self.children[self.children.index(child)] = new
+        self._write_index()
+        return new
 
     def check(self) -> None:
         """Raise if a critical child has exited."""

@@ -6,6 +6,7 @@ Examples::
     relay-sim mission case2 --guidance lvfg --personality px4 --wind 5,270,light
     relay-sim mission case1 --realtime --duration 30 --out build/missions/try
     relay-sim mission all                            # 3 cases x {LVFG, NMPC}: Table II vs paper
+    relay-sim mission case1 --fault gcs@20+5 --fault uav2@40+3   # kill + restart processes
 
 The orbit table is the cached one for the default map (built on first use; ``--table`` to
 give another). Each run writes a report folder (metrics.json, report.md, plots/, logs/,
@@ -67,6 +68,15 @@ def _override(text: str) -> str:
     return text
 
 
+def _fault(text: str) -> Any:
+    from sim.mission_faults import FaultError, parse_fault
+
+    try:
+        return parse_fault(text)
+    except FaultError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -112,6 +122,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report-from", default=None, metavar="DIR",
                    help="do not fly: re-make the report of the finished mission in DIR")
     p.add_argument("--guidance", choices=["nmpc", "lvfg"], default="nmpc")
+    p.add_argument("--fault", action="append", default=[], type=_fault, dest="faults",
+                   metavar="TARGET@AT+DOWN",
+                   help="kill a process (SIGKILL) AT s into the mission and restart it DOWN s "
+                        "later; TARGET gcs (relay-gcs convoy), uav1 or uav2 (that companion); "
+                        "repeatable, e.g. --fault gcs@20+5 --fault uav2@40+3")
     p.add_argument("--out", default=None,
                    help="report folder (default build/missions/CASE-GUIDANCE-PERSONALITY; "
                         "for 'all' the parent of one folder per run)")
@@ -131,7 +146,7 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         gcs_xyz=args.gcs, relay=not args.no_relay, monitor=not args.no_monitor,
         monitor_port=args.monitor_port, progress=not args.quiet,
         monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None,
-        overrides=tuple(args.overrides))
+        overrides=tuple(args.overrides), faults=tuple(getattr(args, "faults", ())))
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -155,12 +170,13 @@ def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
 
 def fly_one(cfg: Any, plots: bool) -> dict[str, Any]:
     from sim.mission import run_mission
+    from sim.mission_faults import add_to_report
     from sim.report import write_report
 
     run = run_mission(cfg)
     t = time.monotonic()
     try:
-        doc = write_report(run, plots=plots)
+        doc = add_to_report(run, write_report(run, plots=plots))
     except Exception as exc:  # the flight happened: keep what we have, say what is missing
         from sim.report import write_minimal_report
 
@@ -214,7 +230,10 @@ def _remake(folder: Path, plots: bool) -> int:
     from sim.report import write_report
 
     try:
-        doc = write_report(load_run(folder), plots=plots)
+        from sim.mission_faults import add_to_report
+
+        run = load_run(folder)
+        doc = add_to_report(run, write_report(run, plots=plots))
     except (MissionError, ValueError, OSError) as exc:
         print(f"relay-sim mission: {exc}", file=sys.stderr)
         return 1
