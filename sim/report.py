@@ -239,6 +239,9 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"(height) on average; against the table's orbits the errors are "
                      f"{tve['orbit_distance_vs_table_m']:.2f} m (orbit distance) and "
                      f"{tve['height_vs_table_m']:.2f} m (height)")
+    if doc["metrics"].get("out_of_comm_causes"):
+        lines.append(importlib.import_module("sim.diagnose").markdown_line(
+            doc["metrics"]["out_of_comm_causes"]))
     ch = doc["metrics"].get("chain")
     if ch:
         lines.append(f"- whole chain GCS - UAV - convoy connected (ground truth, exact LOS + "
@@ -282,6 +285,7 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         "orbit_distance_vs_table_m": float(e["orbit_distance_m"][:, okf].mean())
         if okf.any() else None,
         "height_vs_table_m": float(e["height_m"][:, okf].mean()) if okf.any() else None}
+    metrics["out_of_comm_causes"] = _causes(result, run, umap, lk)
     np.savez_compressed(out / "samples.npz", t_s=result.t_s, convoy_xy_m=result.convoy_xy_m,
                         states=result.states, commands=result.commands,
                         orbit_centre_xy_m=result.orbit_centre_xy_m,
@@ -308,6 +312,19 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc))
     return doc
+
+
+def _causes(result: SimResult, run: MissionRun, umap: Any, flown: Any) -> dict[str, Any] | None:
+    """Why each out-of-communication sample is out (:mod:`sim.diagnose`); None without the
+    mission's own in/out flags."""
+    s = run.truth.samples
+    vis = np.array([s.in_comm.get(sid, []) for _, sid in FOLLOWERS], dtype=bool)
+    if vis.shape != result.states.shape[:2]:
+        return None
+    diag = importlib.import_module("sim.diagnose")
+    out: dict[str, Any] = diag.for_mission(result, run, umap, vis, flown.centre_xy_m,
+                                           flown.height_m)
+    return out
 
 
 def _run_doc(run: MissionRun) -> dict[str, Any]:
