@@ -9,7 +9,8 @@ The pipeline (Section III.C of the paper; ``docs/tables.md``):
 2. Fine grid every ``grid_step_m`` (1 m). A cell is a candidate when it is outside every
    building and its nearest training node has an orbit; other cells are invalid.
 3. Overlapping square tiles (``tile_size_m``, at least ``tile_overlap_m`` overlap); one GP for
-   the height and one for the centre offset per tile (``gcs_bridge.tables_gp.fit_tile``), run
+   the height and one for the centre offset per tile (``gcs_bridge.tables_gp.fit_tile``;
+   Matern kernels by default, ``kernel_height`` / ``kernel_centre`` choose), run
    in-process, on a local process pool (``workers``) or on Dask (``dask`` address).
 4. Blending at the seams: partition-of-unity weights (smoothstep ramps across each overlap),
    mean = weighted mean, variance = the mixture variance (so seam disagreement shows as std).
@@ -32,10 +33,21 @@ from numpy.typing import NDArray
 
 from companion.orbit_table import GridSpec, table_params_hash, write_table
 from companion.params import Params
-from gcs_bridge.tables_gp import TileResult, TileTask, fit_tile
+from gcs_bridge.tables_gp import (
+    KERNEL_CENTRE,
+    KERNEL_HEIGHT,
+    KERNELS,
+    TileResult,
+    TileTask,
+    fit_tile,
+)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+
+_KERNEL_NAMES = {"rbf": "RBF", "matern05": "Matern(nu=0.5)", "matern15": "Matern(nu=1.5)",
+                 "matern25": "Matern(nu=2.5)"}
 
 
 class TablesError(RuntimeError):
@@ -234,6 +246,9 @@ def build_from_function(
     hyper_subset: int = 300,
     dask_timeout_s: float = 10.0,
     meta: dict[str, Any] | None = None,
+    kernel_height: str = KERNEL_HEIGHT,
+    kernel_centre: str = KERNEL_CENTRE,
+    noise_floor: float = 1e-6,
 ) -> BuildReport:
     """Build a table for the convoy area ``bounds`` from any exact-orbit function."""
     tp = params.tables
@@ -242,6 +257,11 @@ def build_from_function(
         raise TablesError(f"empty or invalid area {bounds}")
     if workers < 1:
         raise TablesError(f"--workers must be >= 1, got {workers}")
+    if not (math.isfinite(noise_floor) and 0 < noise_floor < 1):
+        raise TablesError(f"noise_floor must be in (0, 1), got {noise_floor}")
+    for kind in (kernel_height, kernel_centre):
+        if kind not in KERNELS:
+            raise TablesError(f"unknown GP kernel {kind!r} (one of {', '.join(KERNELS)})")
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     inside = inside_fn or (lambda p: np.zeros(len(p), dtype=bool))
@@ -293,6 +313,7 @@ def build_from_function(
             train_xy_m=train_xy[tin], train_height_m=t_h[tin], train_offset_m=t_off[tin],
             pred_xy_m=cell_xy[cin], train_step_m=tp.train_step_m,
             seed=1000 + 2 * tg.index, restarts=restarts, hyper_subset=hyper_subset,
+            kernel_height=kernel_height, kernel_centre=kernel_centre, noise_floor=noise_floor,
         ))
 
     # 4. fit, then blend in tile order (a reorder buffer keeps it executor-independent)
@@ -336,8 +357,13 @@ def build_from_function(
     h = np.clip(h, params.orbit.h_min_m, params.orbit.h_max_m)
     shape = (grid.ny, grid.nx)
     gp_info = {
-        "kernel": "ConstantKernel * RBF + WhiteKernel (sklearn GaussianProcessRegressor, "
-                  "normalize_y, L-BFGS-B on the log marginal likelihood)",
+        "kernel": f"ConstantKernel * {_KERNEL_NAMES[kernel_height]} + WhiteKernel for the "
+                  f"height, ConstantKernel * {_KERNEL_NAMES[kernel_centre]} + WhiteKernel for the "
+                  "centre offset (sklearn GaussianProcessRegressor, normalize_y, L-BFGS-B on "
+                  "the log marginal likelihood)",
+        "kernel_height": kernel_height,
+        "kernel_centre": kernel_centre,
+        "noise_floor": noise_floor,
         "restarts": restarts,
         "train_step_m": tp.train_step_m,
         "tile_size_m": tp.tile_size_m,
@@ -387,6 +413,9 @@ def build_table(
     progress: bool = True,
     restarts: int = 0,
     hyper_subset: int = 300,
+    kernel_height: str = KERNEL_HEIGHT,
+    kernel_centre: str = KERNEL_CENTRE,
+    noise_floor: float = 1e-6,
 ) -> BuildReport:
     """Build the orbit table of ``umap`` (``gcs_bridge.urban.UrbanMap``) over its bounds or
     over the sub-``area`` (x0, y0, x1, y1) of it."""
@@ -403,8 +432,8 @@ def build_table(
         map_hash=umap.map_hash,
         inside_fn=lambda p: np.asarray(umap.building_at(p) >= 0),
         workers=workers, dask=dask, progress=progress, restarts=restarts,
-        hyper_subset=hyper_subset,
-        meta=_map_meta(umap),
+        hyper_subset=hyper_subset, kernel_height=kernel_height, kernel_centre=kernel_centre,
+        noise_floor=noise_floor, meta=_map_meta(umap),
     )
 
 

@@ -2,7 +2,9 @@
 
 :func:`fit_tile` is a pure function of its :class:`TileTask` (arrays in, arrays out, fixed
 random seed, BLAS limited to one thread), so the local process pool and a Dask cluster give
-bit-identical tables. Kernel (the paper's Eq. 5 plus noise): ``C * RBF(l) + White``, with
+bit-identical tables. Kernel: ``C * k(l) + White`` with ``k`` the paper's squared
+exponential (Eq. 5, ``"rbf"``) or a Matern (``"matern05"`` for the height and ``"matern15"``
+for the centre offset by default: the exact orbit is rough, see ``docs/tables.md``), with
 hyper-parameters by maximising the log marginal likelihood (Eq. 6, scikit-learn's L-BFGS-B,
 ``restarts`` extra random starts), targets normalised per output.
 """
@@ -38,7 +40,10 @@ class TileTask:
     seed: int
     restarts: int = 0
     hyper_subset: int = 300
-    std_step_m: float = 2.0  # predictive std on this lattice, bilinear in between (0: exact)
+    std_step_m: float = 2.0  # RBF: predictive std on this lattice, bilinear between (0: exact)
+    kernel_height: str = "matern05"  # one of KERNELS; KERNEL_HEIGHT
+    kernel_centre: str = "matern15"  # KERNEL_CENTRE
+    noise_floor: float = 1e-6  # lower bound of the (normalised) white-noise level
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,19 +58,38 @@ class TileResult:
     reason: str = ""
 
 
-def _kernel(train_step_m: float, span_m: float) -> Any:
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+#: stationary kernels a tile's GP may use: the paper's squared exponential ("rbf") and the
+#: rougher Matern family (nu = 1/2, 3/2, 5/2), each times a constant plus white noise
+KERNELS = ("rbf", "matern05", "matern15", "matern25")
+#: the defaults, measured on Delfshaven (docs/benchmarks.md): the exact orbit is rough (it
+#: jumps as side streets open), so the squared exponential over-smooths; Matern 1/2 (the
+#: exponential kernel) fits the height best, Matern 3/2 the centre offset
+KERNEL_HEIGHT = "matern05"
+KERNEL_CENTRE = "matern15"
 
-    return ConstantKernel(1.0, (1e-3, 1e3)) * RBF(
-        length_scale=4.0 * train_step_m, length_scale_bounds=(0.5 * train_step_m, 4.0 * span_m)
-    ) + WhiteKernel(1e-2, (1e-6, 1.0))
+
+def _kernel(train_step_m: float, span_m: float, kind: str = "rbf", noise_floor: float = 1e-6) -> Any:
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+
+    l0, bounds = 4.0 * train_step_m, (0.5 * train_step_m, 4.0 * span_m)
+    base: Any
+    if kind == "rbf":
+        base = RBF(length_scale=l0, length_scale_bounds=bounds)
+    elif kind in KERNELS:
+        base = Matern(length_scale=l0, length_scale_bounds=bounds, nu=int(kind[-2:]) / 10.0)
+    else:
+        raise ValueError(f"unknown GP kernel {kind!r} (one of {', '.join(KERNELS)})")
+    noise0 = max(1e-2, noise_floor)
+    return ConstantKernel(1.0, (1e-3, 1e3)) * base + WhiteKernel(noise0, (noise_floor, 1.0))
 
 
-def _describe(gp: Any) -> dict[str, Any]:
+def _describe(gp: Any, kind: str) -> dict[str, Any]:
     k = gp.kernel_
     ymean = np.atleast_1d(gp._y_train_mean)
     ystd = np.atleast_1d(gp._y_train_std)
     return {
+        "kernel": kind,
+        "nu": None if kind == "rbf" else float(k.k1.k2.nu),  # Matern smoothness
         "signal_var": float(k.k1.k1.constant_value),
         "length_scale_m": float(k.k1.k2.length_scale),
         "noise_var": float(k.k2.noise_level),
@@ -75,12 +99,13 @@ def _describe(gp: Any) -> dict[str, Any]:
     }
 
 
-def make_gp(train_step_m: float, span_m: float, seed: int, restarts: int) -> Any:
+def make_gp(train_step_m: float, span_m: float, seed: int, restarts: int,
+            kernel: str = "rbf", noise_floor: float = 1e-6) -> Any:
     """The regressor used for every tile (exposed so tests can reproduce a tile's GP)."""
     from sklearn.gaussian_process import GaussianProcessRegressor
 
     return GaussianProcessRegressor(
-        kernel=_kernel(train_step_m, span_m),
+        kernel=_kernel(train_step_m, span_m, kernel, noise_floor),
         normalize_y=True,
         n_restarts_optimizer=restarts,
         random_state=seed,
@@ -98,7 +123,7 @@ def _fit(gp: Any, x: FloatArray, y: FloatArray) -> Any:
     return gp
 
 
-def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int) -> Any:
+def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int, kernel: str = "rbf") -> Any:
     """Hyper-parameters by maximising the log marginal likelihood on a random subset of at
     most ``task.hyper_subset`` nodes (the O(n^3) optimiser loop), then the GP conditioned on
     all nodes with those hyper-parameters fixed (one Cholesky)."""
@@ -109,10 +134,11 @@ def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int) -> Any:
     if len(x) > task.hyper_subset:
         pick = np.sort(np.random.default_rng(seed).choice(len(x), task.hyper_subset, replace=False))
         xs, ys = x[pick], y[pick]
-    sub = _fit(make_gp(task.train_step_m, span, seed, task.restarts), xs, ys)
+    nf = task.noise_floor
+    sub = _fit(make_gp(task.train_step_m, span, seed, task.restarts, kernel, nf), xs, ys)
     if task.restarts == 0 and _at_bound(sub.kernel_):
         # the optimum sits on a bound: try random starts before accepting it
-        sub = _fit(make_gp(task.train_step_m, span, seed, 3), xs, ys)
+        sub = _fit(make_gp(task.train_step_m, span, seed, 3, kernel, nf), xs, ys)
     if len(x) > task.hyper_subset:
         gp = GaussianProcessRegressor(
             kernel=sub.kernel_, normalize_y=True, optimizer=None, copy_X_train=False
@@ -133,14 +159,15 @@ def _at_bound(kernel: Any) -> bool:
     return bool(near_lo[0] or near_hi[0] or near_lo[1] or near_hi[2])
 
 
-def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
+def predict_std(gp: Any, pts: FloatArray, step_m: float,
+                origin: FloatArray | None = None) -> FloatArray:
     """GP predictive std at ``pts``: exact at the nodes of a ``step_m`` lattice anchored at
-    the points' lower-left corner and bilinear between them (the std is smooth on the scale
-    of the kernel's length; this saves ~3/4 of the O(n^2 m) triangular solves). ``step_m``
-    0: exact at every point."""
+    ``origin`` (default: the points' lower-left corner) and bilinear between them (where
+    the std is smooth on the scale of the kernel's length this saves ~3/4 of the O(n^2 m)
+    triangular solves). ``step_m`` 0: exact at every point."""
     if step_m <= 0:
         return np.asarray(gp.predict(pts, return_std=True)[1], dtype=np.float64)
-    o = pts.min(axis=0)
+    o = pts.min(axis=0) if origin is None else np.asarray(origin, dtype=np.float64)
     g = (pts - o) / step_m
     i0 = np.floor(g + 1e-9).astype(np.int64)
     f = np.clip(g - i0, 0.0, 1.0)
@@ -157,6 +184,52 @@ def predict_std(gp: Any, pts: FloatArray, step_m: float) -> FloatArray:
     vals = np.zeros(len(uniq))
     vals[need] = gp.predict(o + step_m * uniq[need].astype(np.float64), return_std=True)[1]
     return np.asarray(np.sum(wts * vals[inv], axis=0), dtype=np.float64)
+
+
+#: the std lattice is kept only if, on a sample of cells, its 99th-percentile relative error
+#: against the exact std is below this; otherwise the std is computed exactly at every cell
+STD_LATTICE_TOL = 0.05
+_STD_CHECK_CELLS = 256
+
+
+def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
+                 seed: int) -> tuple[FloatArray, FloatArray, str]:
+    """GP mean and predictive std at ``pts``. The std comes from the ``step_m`` lattice
+    (:func:`predict_std`) if, on a seeded sample of the points, its 99th-percentile
+    relative error against the exact std is under :data:`STD_LATTICE_TOL`; otherwise it is
+    exact everywhere (one ``predict(return_std=True)`` for both). A GP that interpolates
+    its data (noise at the floor, as a Matern GP on the exact orbits does) has an std that
+    dips to ~0 at every training node, which a lattice cannot follow. Also returns how the
+    std was computed, for the table header."""
+    if step_m > 0 and len(pts):
+        k = min(len(pts), _STD_CHECK_CELLS)
+        pick = np.random.default_rng(seed).choice(len(pts), k, replace=False)
+        lat = predict_std(gp, pts[pick], step_m, origin=pts.min(axis=0))
+        exact = np.asarray(gp.predict(pts[pick], return_std=True)[1], dtype=np.float64)
+        err = float(np.percentile(np.abs(lat - exact) / np.maximum(exact, 1e-12), 99))
+        if err <= STD_LATTICE_TOL:
+            return predict_chunked(gp, pts), predict_std(gp, pts, step_m), (
+                f"{step_m:g} m lattice, bilinear (p99 error {err:.1%})")
+        how = f"exact (a {step_m:g} m lattice missed by {err:.0%})"
+    else:
+        how = "exact"
+    mean, std = predict_chunked(gp, pts, return_std=True)
+    return mean, std, how
+
+
+#: prediction points per block: the (block x n) cross-covariance stays in cache-friendly
+#: tens of MB instead of ~100 MB per temporary for a whole tile (same values, bit for bit)
+PREDICT_BLOCK = 2048
+
+
+def predict_chunked(gp: Any, pts: FloatArray, return_std: bool = False) -> Any:
+    """``gp.predict`` in blocks of :data:`PREDICT_BLOCK` points: the mean, or (mean, std)."""
+    parts = [gp.predict(pts[a : a + PREDICT_BLOCK], return_std=return_std)
+             for a in range(0, len(pts), PREDICT_BLOCK)] or [gp.predict(pts, return_std=return_std)]
+    if return_std:
+        return (np.concatenate([np.asarray(p[0], dtype=np.float64) for p in parts]),
+                np.concatenate([np.asarray(p[1], dtype=np.float64) for p in parts]))
+    return np.concatenate([np.asarray(p, dtype=np.float64) for p in parts])
 
 
 def fit_tile(task: TileTask) -> TileResult:
@@ -179,14 +252,14 @@ def fit_tile(task: TileTask) -> TileResult:
     x = task.train_xy_m - c
     xp = task.pred_xy_m - c
     with threadpool_limits(1):
-        gp_h = fit_gp(x, task.train_height_m, task, task.seed)
-        gp_c = fit_gp(x, task.train_offset_m, task, task.seed + 1)
-        h = gp_h.predict(xp)
-        s = predict_std(gp_h, xp, task.std_step_m)
-        off = gp_c.predict(xp)
+        gp_h = fit_gp(x, task.train_height_m, task, task.seed, task.kernel_height)
+        gp_c = fit_gp(x, task.train_offset_m, task, task.seed + 1, task.kernel_centre)
+        h, s, std_how = mean_and_std(gp_h, xp, task.std_step_m, task.seed)
+        off = predict_chunked(gp_c, xp)
     hyper = {
-        "n_train": n, "n_hyper": min(n, task.hyper_subset),
-        "height": _describe(gp_h), "centre_offset": _describe(gp_c),
+        "n_train": n, "n_hyper": min(n, task.hyper_subset), "height_std": std_how,
+        "height": _describe(gp_h, task.kernel_height),
+        "centre_offset": _describe(gp_c, task.kernel_centre),
     }
     return TileResult(
         task.index,

@@ -146,7 +146,7 @@ def test_lookup_agrees_with_the_gp_at_grid_points(built):
     """Re-create tile 0's GP from the hyper-parameters the header records, condition it on
     the same training nodes and predict at grid nodes where tile 0 alone has weight."""
     from sklearn.gaussian_process import GaussianProcessRegressor
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
     _, out = built
     with OrbitTable.load(out) as t:
@@ -157,7 +157,10 @@ def test_lookup_agrees_with_the_gp_at_grid_points(built):
         sel = ex.ok & (nodes[:, 0] >= x0) & (nodes[:, 0] <= x1)
         c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
         hp = tile["height"]
-        kern = ConstantKernel(hp["signal_var"], "fixed") * RBF(hp["length_scale_m"], "fixed") \
+        assert hp["kernel"] == t.header["gp"]["kernel_height"]
+        base = (RBF(hp["length_scale_m"], "fixed") if hp["kernel"] == "rbf"
+                else Matern(hp["length_scale_m"], "fixed", nu=hp["nu"]))
+        kern = ConstantKernel(hp["signal_var"], "fixed") * base \
             + WhiteKernel(hp["noise_var"], "fixed")
         gp = GaussianProcessRegressor(kern, normalize_y=True, optimizer=None)
         gp.fit(nodes[sel] - c, ex.height_m[sel])
@@ -253,13 +256,88 @@ def test_sparse_tile_cells_stay_invalid(tmp_path, small_params):
         assert t.lookup(np.array([[120.0, 30.0]])).valid.all()
 
 
+@pytest.mark.parametrize(("kh", "kc"), [("rbf", "rbf"), ("matern05", "matern15"),
+                                       ("matern25", "matern05")])
+def test_tile_kernels_are_recorded_and_reproduced(kh, kc):
+    """Each kernel choice is fitted, recorded in the tile's hyper-parameters, and the tile's
+    mean and std are that GP's own prediction (std exact for Matern, lattice for RBF)."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+
+    gx, gy = np.meshgrid(np.arange(0.0, 48.1, 4.0), np.arange(0.0, 40.1, 4.0))
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    h, off = truth(xy)
+    px, py = np.meshgrid(np.arange(2.0, 46.0, 1.0), np.arange(2.0, 38.0, 1.0))
+    pred = np.column_stack([px.ravel(), py.ravel()])
+    task = TileTask(0, (24.0, 20.0), xy, h, off, pred, 4.0, 3, kernel_height=kh,
+                    kernel_centre=kc)
+    r = fit_tile(task)
+    assert r.ok
+    hp, cp = r.hyper["height"], r.hyper["centre_offset"]
+    assert (hp["kernel"], cp["kernel"]) == (kh, kc)
+    for d, kind in ((hp, kh), (cp, kc)):
+        assert d["nu"] == (None if kind == "rbf" else int(kind[-2:]) / 10)
+    base = (RBF(hp["length_scale_m"], "fixed") if kh == "rbf"
+            else Matern(hp["length_scale_m"], "fixed", nu=hp["nu"]))
+    kern = ConstantKernel(hp["signal_var"], "fixed") * base + WhiteKernel(hp["noise_var"], "fixed")
+    gp = GaussianProcessRegressor(kern, normalize_y=True, optimizer=None).fit(xy - [24.0, 20.0], h)
+    mean, std = gp.predict(pred - [24.0, 20.0], return_std=True)
+    assert np.allclose(r.height_m, mean, atol=1e-6)
+    rel = np.abs(r.height_std_m - std) / std
+    if r.hyper["height_std"].startswith("exact"):
+        assert np.allclose(r.height_std_m, std, rtol=1e-6, atol=1e-9)
+    else:  # the lattice, kept only where it is close to the exact std
+        assert "lattice" in r.hyper["height_std"]
+        assert np.percentile(rel, 99) < 0.08 and np.median(rel) < 0.02
+    assert np.sqrt(np.mean((r.height_m - truth(pred)[0]) ** 2)) < 0.5
+
+
+def test_unknown_kernel_is_refused(tmp_path, small_params):
+    from gcs_bridge.tables_gp import make_gp
+
+    with pytest.raises(TablesError, match="unknown GP kernel 'matern35'"):
+        build_from_function(orbit_fn, AREA, small_params, tmp_path / "k.tbl", map_hash="m",
+                            progress=False, kernel_centre="matern35")
+    assert not (tmp_path / "k.tbl").exists()
+    with pytest.raises(ValueError, match="unknown GP kernel"):
+        make_gp(4.0, 80.0, 0, 0, kernel="gaussian")
+
+
+def test_std_falls_back_to_exact_where_the_lattice_misses():
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+
+    from gcs_bridge.tables_gp import mean_and_std, predict_std
+
+    gx, gy = np.meshgrid(np.arange(-40.0, 41.0, 4.0), np.arange(-40.0, 41.0, 4.0))
+    x = np.column_stack([gx.ravel(), gy.ravel()])
+    y = np.random.default_rng(1).standard_normal(len(x))  # rough data, 4 m grid
+    px, py = np.meshgrid(np.arange(-40.0, 41.0), np.arange(-40.0, 41.0))
+    pts = np.column_stack([px.ravel(), py.ravel()])
+    # interpolating (noise ~0): the std dips to ~0 at every node, the lattice cannot follow
+    interp = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * Matern(20.0, "fixed", nu=0.5)
+                                      + WhiteKernel(1e-6, "fixed"), optimizer=None).fit(x, y)
+    m, s, how = mean_and_std(interp, pts, 2.0, seed=0)
+    assert how.startswith("exact (a 2 m lattice missed by")
+    assert np.allclose(s, predict_std(interp, pts, 0.0), rtol=1e-9, atol=1e-12)
+    assert np.allclose(m, interp.predict(pts), rtol=1e-9, atol=1e-12)
+    # a smooth, noisy GP: the lattice stays
+    smooth = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(8.0, "fixed")
+                                      + WhiteKernel(0.05, "fixed"), optimizer=None).fit(x, y)
+    m, s, how = mean_and_std(smooth, pts, 2.0, seed=0)
+    assert how.startswith("2 m lattice")
+    assert np.array_equal(s, predict_std(smooth, pts, 2.0))
+    assert np.allclose(m, smooth.predict(pts), rtol=1e-9, atol=1e-12)
+    assert mean_and_std(smooth, pts, 0.0, seed=0)[2] == "exact"
+
+
 def test_std_lattice_matches_exact_std():
     from gcs_bridge.tables_gp import make_gp, predict_std
 
     rng = np.random.default_rng(2)
     x = rng.uniform(-40, 40, (150, 2))
     y = np.sin(x[:, 0] / 9.0) + 0.1 * rng.standard_normal(150)
-    gp = make_gp(4.0, 80.0, 0, 0).fit(x, y)
+    gp = make_gp(4.0, 80.0, 0, 0, kernel="rbf").fit(x, y)
     gx, gy = np.meshgrid(np.arange(-40.0, 41.0), np.arange(-40.0, 41.0))
     pts = np.column_stack([gx.ravel(), gy.ravel()])
     exact = gp.predict(pts, return_std=True)[1]
