@@ -8,6 +8,7 @@ UAV to its loiter point (DO_REPOSITION).
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 import time
 from collections import deque
@@ -45,6 +46,8 @@ class OperatorLink:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._last_hb = 0.0
+        self._pos: tuple[int, int, int, int] | None = None  # GLOBAL_POSITION_INT lat, lon, vx, vy
+        self._parking: tuple[GeoOrigin, float, float, float, bool, float] | None = None
 
     def __enter__(self) -> OperatorLink:
         return self
@@ -88,6 +91,8 @@ class OperatorLink:
                 self.custom_mode = int(msg.custom_mode)
                 with contextlib.suppress(Exception):
                     self.mode = str(mavutil.mode_string_v10(msg))
+            elif kind == "GLOBAL_POSITION_INT":
+                self._pos = (int(msg.lat), int(msg.lon), int(msg.vx), int(msg.vy))
             elif kind == "STATUSTEXT":
                 self.statustexts.append(str(msg.text))
             elif kind == "COMMAND_ACK":
@@ -112,8 +117,28 @@ class OperatorLink:
         with self._lock:
             self.conn.mav.command_long_send(self.sysid, 1, command, 0, *p)
 
+    def parked(self, tol_m: float = 10.0, give_up_s: float = 20.0) -> bool:
+        """On the parking orbit of the last ``reposition`` (within ``tol_m`` of its radius,
+        circling its way), or ``give_up_s`` wall seconds after it; True without one."""
+        if self._parking is None:
+            return True
+        origin, x0, y0, radius, ccw, since = self._parking
+        if time.monotonic() - since > give_up_s:
+            return True
+        pos = self._pos
+        if pos is None:
+            return False
+        x, y, _ = (float(c) for c in origin.mavlink_to_enu(pos[0], pos[1], 0))
+        rx, ry = x - x0, y - y0
+        ve, vn = pos[3] / 100.0, pos[2] / 100.0
+        turning_ccw = rx * vn - ry * ve > 0.0
+        return abs(math.hypot(rx, ry) - radius) <= tol_m and turning_ccw == ccw
+
     def request_companion_mode(self) -> None:
-        """GUIDED (ArduPlane) or OFFBOARD (PX4): the operator hands control to the companion."""
+        """GUIDED (ArduPlane) or OFFBOARD (PX4): the operator hands control to the companion,
+        once the UAV flies its parking orbit (a PX4 reverses from its clockwise Hold)."""
+        if not self.parked():
+            return
         flag = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.is_px4:
             self.command_long(mav.MAV_CMD_DO_SET_MODE, flag, PX4_OFFBOARD_MAIN, 0)
@@ -125,6 +150,19 @@ class OperatorLink:
         """DO_REPOSITION (COMMAND_INT, change-mode flag): loiter at a local-frame point
         (``ccw``: counter-clockwise, as the followers fly their orbits)."""
         lat_e7, lon_e7, _ = origin.enu_to_mavlink((x_m, y_m, 0.0))
+        self._parking = (origin, x_m, y_m, radius_m, ccw, time.monotonic())
+        t_end = time.monotonic() + 10.0  # the command depends on the autopilot: its heartbeat
+        while self.autopilot is None and time.monotonic() < t_end and not self._stop.is_set():
+            time.sleep(0.05)
+        if self.is_px4:
+            # PX4 takes no loiter direction from DO_REPOSITION (param4 is a yaw, the loiter
+            # is clockwise); fixed-wing DO_ORBIT is a loiter, radius < 0 = counter-clockwise
+            with self._lock:
+                self.conn.mav.command_int_send(
+                    self.sysid, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_DO_ORBIT,
+                    0, 0, -float(radius_m) if ccw else float(radius_m), math.nan, math.nan,
+                    math.nan, lat_e7, lon_e7, float(height_m))
+            return
         with self._lock:
             self.conn.mav.command_int_send(
                 self.sysid, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_DO_REPOSITION,

@@ -10,8 +10,13 @@ from pymavlink import mavutil
 
 from companion.adapters import CommandRefused, Px4Adapter
 from companion.adapters.base import quaternion_to_euler
-from companion.datatypes import GuidanceCommand, Orbit
+from companion.adapters.px4 import load_factor, trim_pitch
+from companion.datatypes import GuidanceCommand, Orbit, VehicleState
+from companion.frames import GeoOrigin
+from sim.autopilot.core import VehicleConfig
+from sim.world import World
 from tests._companion_peer import ORIGIN
+from tests.emulator_link import Link
 from tests.test_adapter_ardupilot import RecordingPort, state
 
 mav = mavutil.mavlink
@@ -84,9 +89,12 @@ def test_prime_hold_release_and_refusals(params):
     assert p[1] & 8 and p[1] & 16 and p[1] & 32  # position only: velocity ignored
     port.calls.clear()
     ad.hold(Orbit(10.0, 20.0, 90.0, 45.0), px4_state(), 2.0)
-    (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
+    assert port.of("command_int", mav.MAV_CMD_DO_REPOSITION) == []  # PX4: no direction in it
+    (orb,) = port.of("command_int", mav.MAV_CMD_DO_ORBIT)
     (mode,) = port.of("command_long", mav.MAV_CMD_DO_SET_MODE)
-    assert (rep[7], rep[8]) == ORIGIN.enu_to_mavlink((10.0, 20.0, 90.0))[:2]
+    assert orb[2] == mav.MAV_FRAME_GLOBAL and orb[3] == -45.0  # r_d, counter-clockwise
+    assert (orb[7], orb[8]) == ORIGIN.enu_to_mavlink((10.0, 20.0, 90.0))[:2]
+    assert orb[9] == pytest.approx(ORIGIN.alt_m + 90.0)  # AMSL in MAV_FRAME_GLOBAL
     assert mode[2:5] == (1.0, 4.0, 3.0)  # AUTO.LOITER = PX4 Hold
     assert ad.stream(px4_state(), 2.1) == []
     with pytest.raises(CommandRefused):
@@ -97,3 +105,226 @@ def test_prime_hold_release_and_refusals(params):
     assert ad.refused == 2
     with pytest.raises(ValueError, match="COM_OF_LOSS_T"):
         Px4Adapter(port, params, ORIGIN, stream_hz=2.0)
+
+
+def _att(port):
+    """(roll, pitch, thrust) of every attitude setpoint sent."""
+    return [(*quaternion_to_euler(a[2])[:2], a[3]) for a in port.of("attitude")]
+
+
+def test_trim_pitch_grows_with_load_factor_over_speed_squared():
+    # relay_uav in JSBSim (level and 50 deg bank, measured by TECS trims): pitch - gamma
+    assert trim_pitch(-0.006, 0.078, 20.0, 20.0, 0.0) == pytest.approx(-0.006)
+    assert trim_pitch(-0.006, 0.078, 20.0, 13.0, 0.0) == pytest.approx(0.100, abs=0.01)
+    assert trim_pitch(-0.006, 0.078, 20.0, 13.0, math.radians(50)) == pytest.approx(0.132, abs=0.01)
+    assert trim_pitch(-0.006, 0.078, 20.0, 20.0, math.radians(50)) == pytest.approx(0.024, abs=0.01)
+    assert trim_pitch(-0.006, 0.078, 20.0, 25.0, 0.0) == pytest.approx(-0.034, abs=0.01)
+    assert load_factor(0.0) == 1.0 and load_factor(math.radians(60)) == pytest.approx(2.0)
+    assert load_factor(math.pi / 2) == 4.0  # capped, never a division by zero
+
+
+def test_pitch_holds_the_angle_of_attack_a_slow_banked_plane_needs(params):
+    w = 9.80665 * math.tan(math.radians(45.0)) / 14.0  # 45 deg at 14 m/s
+    pitches = {}
+    for name, v, turn in (("trim", 20.0, 0.0), ("slow", 14.0, 0.0), ("slow_banked", 14.0, w)):
+        port = RecordingPort()
+        ad = Px4Adapter(port, params, ORIGIN)
+        ad.command(GuidanceCommand(v, turn, 0.0, 0.0), px4_state(airspeed_m_s=v), 10.0)
+        pitches[name] = _att(port)[0][1]
+    assert pitches["trim"] == pytest.approx(ad.pitch_trim_rad, abs=1e-6)
+    assert pitches["slow_banked"] > pitches["slow"] > pitches["trim"] + 0.05
+
+
+def test_speed_aimed_at_stays_above_stall_times_root_load_factor(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    ad.command(GuidanceCommand(10.0, 0.6, 0.0, 0.0), px4_state(airspeed_m_s=15.0), 10.0)
+    (sent,) = ad.command(GuidanceCommand(10.0, 0.6, 0.0, 0.0), px4_state(airspeed_m_s=15.0), 10.5)
+    roll = sent.values["roll_rad"]
+    floor = params.envelope.airspeed_min_m_s / math.sqrt(math.cos(roll))
+    assert sent.values["airspeed_cmd_m_s"] == pytest.approx(floor)
+    assert "turn_min_airspeed" in sent.clamped and floor > params.envelope.airspeed_min_m_s + 1
+    fresh = Px4Adapter(RecordingPort(), params, ORIGIN)
+    (level,) = fresh.command(GuidanceCommand(10.0, 0.0, 0.0, 0.0), px4_state(airspeed_m_s=15.0),
+                             11.0)
+    assert "turn_min_airspeed" not in level.clamped  # wings level: the envelope's minimum
+    assert level.values["airspeed_cmd_m_s"] == params.envelope.airspeed_min_m_s
+
+
+def test_thrust_feed_forward_follows_speed_climb_and_turn(params):
+    def thrust(v_cmd, climb=0.0, w=0.0):
+        port = RecordingPort()
+        ad = Px4Adapter(port, params, ORIGIN)  # at the commanded speed: no loop error
+        ad.command(GuidanceCommand(v_cmd, w, 0.0, climb), px4_state(airspeed_m_s=v_cmd), 10.0)
+        return _att(port)[0][2]
+    base = thrust(20.0)
+    assert base == pytest.approx(0.56)
+    assert thrust(25.0) == pytest.approx(base + 5 * 0.03)  # more drag to beat
+    assert thrust(20.0, climb=2.0) == pytest.approx(base + 2 * 0.035)
+    assert thrust(20.0, w=0.5) > base + 0.01  # the turn's induced drag
+
+
+def test_speed_integral_does_not_wind_up_at_full_throttle(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    t = 10.0
+    for _ in range(40):  # 4 s far too slow: throttle pinned at 1
+        ad.command(GuidanceCommand(30.0, 0.0, 0.0, 0.0), px4_state(airspeed_m_s=14.0), t)
+        for k in range(1, 5):
+            ad.stream(px4_state(airspeed_m_s=14.0), t + 0.1 * k)
+        t += 0.5
+    assert all(a[2] == 1.0 for a in _att(port))
+    assert ad._speed_integ == 0.0
+    port.calls.clear()
+    ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0), px4_state(airspeed_m_s=20.0), t)
+    assert _att(port)[0][2] == pytest.approx(0.56)  # at speed again: no stored thrust
+
+
+def test_pitch_trades_height_for_speed_and_integrates_height(params):
+    def first_pitch(v, z=80.0):
+        port = RecordingPort()
+        ad = Px4Adapter(port, params, ORIGIN)
+        ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0), px4_state(airspeed_m_s=v, z_m=z), 10.0)
+        return _att(port)[0][1], ad, port
+    level, _, _ = first_pitch(20.0)
+    trim24 = trim_pitch(-0.006, 0.078, 20.0, 24.0, 0.0)
+    assert first_pitch(24.0)[0] == pytest.approx(trim24 + 0.08)  # too fast: nose up (capped)
+    assert first_pitch(17.0)[0] < level  # too slow: nose down
+    # sinking 0.5 m/s under a level command, tick after tick: each command restarts the
+    # height reference at the plane, the integral of the climb-rate error stays
+    sink = dict(ground_speed_m_s=20.0, gamma_rad=math.atan(-0.5 / 20.0))
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    t, first = 10.0, None
+    for _ in range(8):
+        ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0),
+                   px4_state(z_m=80.0 - 0.5 * (t - 10), **sink), t)
+        first = _att(port)[0][1] if first is None else first
+        for k in range(1, 5):
+            ad.stream(px4_state(z_m=80.0 - 0.5 * (t + 0.1 * k - 10), **sink), t + 0.1 * k)
+        t += 0.5
+    ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0), px4_state(z_m=80.0 - 0.5 * (t - 10), **sink), t)
+    assert first == pytest.approx(level)
+    assert _att(port)[-1][1] == pytest.approx(level + 0.02 * 0.5 * 4.0, abs=0.005)
+
+
+def test_bad_trim_settings_are_refused(params):
+    with pytest.raises(ValueError, match="trim airspeed"):
+        Px4Adapter(RecordingPort(), params, ORIGIN, trim_airspeed_m_s=0.0)
+    with pytest.raises(ValueError, match="alpha_lift"):
+        Px4Adapter(RecordingPort(), params, ORIGIN, alpha_lift_rad=-0.1)
+
+
+def test_a_non_finite_path_angle_never_poisons_the_height_integral(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    ad.command(GuidanceCommand(20.0, 0.0, 0.0, 1.0), px4_state(), 10.0)
+    for k, bad in enumerate((math.nan, math.inf, -math.inf), start=1):
+        ad.stream(px4_state(gamma_rad=bad, ground_speed_m_s=20.0), 10.0 + 0.1 * k)
+        ad.stream(px4_state(gamma_rad=0.1, ground_speed_m_s=bad), 10.05 + 0.1 * k)
+    assert math.isfinite(ad._height_integ)
+    assert all(math.isfinite(x) for a in _att(port) for x in a)
+
+
+# --- against the real thing: the emulated PX4 (JSBSim relay_uav) over real UDP, lockstep ---
+class LinkPort:
+    """The adapter's port onto a tests.emulator_link.Link (real MAVLink bytes over UDP)."""
+
+    def __init__(self, link: Link) -> None:
+        self.link, self.mav = link, link.mav
+
+    def command_int(self, command, frame, p1=0.0, p2=0.0, p3=0.0, p4=0.0, x=0, y=0, z=0.0):
+        self.mav.command_int_send(self.link.sysid, 1, frame, command, 0, 0, p1, p2, p3, p4,
+                                  x, y, z)
+        return True
+
+    def command_long(self, command, *p):
+        self.mav.command_long_send(self.link.sysid, 1, command, 0, *[*p, 0, 0, 0, 0, 0, 0, 0][:7])
+        return True
+
+    def set_attitude_target(self, type_mask, q, thrust=0.0):
+        self.mav.set_attitude_target_send(0, self.link.sysid, 1, type_mask, list(q), 0, 0, 0,
+                                          thrust)
+        return True
+
+    def set_position_target_global_int(self, type_mask, lat_e7, lon_e7, alt_m, vel_ned):
+        self.mav.set_position_target_global_int_send(0, self.link.sysid, 1, 6, type_mask,
+                                                     lat_e7, lon_e7, alt_m, *vel_ned,
+                                                     0, 0, 0, 0, 0)
+        return True
+
+
+class Flight:
+    """One emulated PX4 in OFFBOARD flown by a Px4Adapter; state from the world's truth."""
+
+    def __init__(self, world: World, params) -> None:
+        self.w, self.link = world, Link(world)
+        self.origin = GeoOrigin(*world.vehicles[0].vehicle.cfg.home)
+        self.ad = Px4Adapter(LinkPort(self.link), params, self.origin)
+        self._prev: tuple[float, float] | None = None
+        self.w_meas = 0.0
+
+    def state(self) -> VehicleState:
+        st = self.w.states()[0]
+        x, y, z = (float(c) for c in self.origin.to_enu(st.lat_deg, st.lon_deg, st.alt_amsl_m))
+        chi = math.atan2(st.v_north_m_s, st.v_east_m_s)
+        gs = math.hypot(st.v_north_m_s, st.v_east_m_s)
+        return VehicleState(self.w.t_s, x, y, z, chi, math.atan2(st.climb_m_s, gs),
+                            st.airspeed_m_s, self.w_meas, 0.0, st.roll_rad, gs, "OFFBOARD", True)
+
+    def fly(self, seconds: float, cmd: GuidanceCommand) -> list[VehicleState]:
+        out, end, next_cmd = [], self.w.t_s + seconds - 1e-9, self.w.t_s
+        while self.w.t_s < end:
+            s = self.state()
+            if self.w.t_s >= next_cmd - 1e-9:
+                self.ad.command(cmd, s, self.w.t_s)
+                next_cmd += 0.5
+            else:
+                self.ad.stream(s, self.w.t_s)
+            self.link.pump(0.05)
+            chi = self.state().chi_rad
+            if self._prev is not None:
+                d = math.remainder(chi - self._prev[1], 2 * math.pi) / (self.w.t_s - self._prev[0])
+                self.w_meas += (d - self.w_meas) * 0.25
+            self._prev = (self.w.t_s, chi)
+            out.append(self.state())
+        return out
+
+
+@pytest.fixture
+def flight(params):
+    cfg = VehicleConfig(personality="px4", udp_port=0, tcp_port=-1, boot_delay_s=0.0,
+                        start="air", start_alt_m=120.0)
+    with World([cfg], speedup=None) as w:
+        f = Flight(w, params)
+        f.link.pump(0.5)
+        f.ad.prime(f.state(), w.t_s)
+        f.link.pump(0.1)
+        assert f.link.long(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+        assert w.vehicles[0].vehicle.mode == (6 << 16)  # OFFBOARD
+        yield f
+        f.link.close()
+
+
+def test_emulated_px4_flies_a_slow_banked_turn_level(flight):
+    """14 m/s at 45 deg of bank: the trim pitch for n / v^2 keeps it level and turning (a
+    fixed trim pitch sank it and the turn rate collapsed, measured in SITL)."""
+    w = 9.80665 * math.tan(math.radians(45.0)) / 14.0
+    flight.fly(8.0, GuidanceCommand(14.0, 0.0, 0.0, 0.0))
+    z0 = flight.state().z_m
+    track = flight.fly(12.0, GuidanceCommand(14.0, w, 0.0, 0.0))
+    zs = [s.z_m for s in track]
+    assert max(abs(z - z0) for z in zs) < 3.0, (min(zs) - z0, max(zs) - z0)
+    tail = track[-40:]  # the last 2 s
+    assert sum(s.turn_rate_rad_s for s in tail) / len(tail) > 0.85 * w
+    assert min(s.airspeed_m_s for s in track) > 12.0
+
+
+def test_emulated_px4_speed_step_keeps_its_height(flight):
+    flight.fly(6.0, GuidanceCommand(20.0, 0.0, 0.0, 0.0))
+    z0 = flight.state().z_m
+    up = flight.fly(8.0, GuidanceCommand(24.0, 0.0, 0.0, 0.0))
+    assert abs(up[-1].airspeed_m_s - 24.0) < 0.7
+    down = flight.fly(8.0, GuidanceCommand(16.0, 0.0, 0.0, 0.0))
+    assert abs(down[-1].airspeed_m_s - 16.0) < 0.7
+    assert max(abs(s.z_m - z0) for s in up + down) < 4.0

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from sim.autopilot.core import VehicleConfig
+from sim.autopilot.core import LoiterTarget, VehicleConfig
 from sim.autopilot.px4 import AUTO_LOITER, AUTO_RTL, AUTO_TAKEOFF, MODE_OFFBOARD, px4_mode
 from sim.world import World
 from tests.emulator_link import Link, angle_diff_deg
@@ -207,3 +207,53 @@ def test_offboard_position_velocity_setpoint_follows_the_line(air: Link) -> None
     assert abs(n) < 15.0  # on the line (north = 0)...
     assert abs(angle_diff_deg(air.cog_deg(), 90.0)) < 8.0  # ...flying east along it
     assert abs(air.rel_alt_m() - 110.0) < 5.0
+
+
+def _loiter_of(link: Link) -> LoiterTarget | None:  # the vehicle's loiter target
+    return link.w.vehicles[0].vehicle.loiter
+
+
+def test_air_start_flies_on_along_a_clockwise_circle_through_its_start() -> None:
+    # not banking hard onto a circle centred on itself: tangent to the start heading (north)
+    with World([_cfg(start="air", boot_delay_s=0.0, start_heading_deg=0.0)], speedup=None) as w:
+        link = Link(w)
+        link.pump(0.1)
+        lt, v = _loiter_of(link), w.vehicles[0].vehicle
+        assert v.mode == AUTO_LOITER and not lt.ccw
+        assert (lt.north_m, lt.east_m) == pytest.approx((0.0, 80.0), abs=2.5)  # off the right wing
+        link.pump(4.0)
+        st = w.states()[0]
+        assert 15.0 < math.degrees(st.roll_rad) < 40.0  # a gentle right turn (27 deg on r 80)
+        n, e = v.ne_of(st)
+        assert abs(math.hypot(n - lt.north_m, e - lt.east_m) - 80.0) < 5.0
+        link.close()
+
+
+def test_do_orbit_counter_clockwise_and_its_altitude_frame(air: Link) -> None:
+    v = air.w.vehicles[0].vehicle
+    lat, lon = v.latlon_of(200.0, 100.0)
+    home = v.home_alt_amsl_m
+    assert air.int_(mav.MAV_CMD_DO_ORBIT, -45.0, math.nan, math.nan, math.nan,
+                    int(lat * 1e7), int(lon * 1e7), home + 90.0, frame=mav.MAV_FRAME_GLOBAL) == A
+    lt = _loiter_of(air)
+    assert v.mode == AUTO_LOITER and lt.ccw and lt.radius_m == 45.0
+    assert lt.alt_amsl_m == pytest.approx(home + 90.0)  # AMSL in MAV_FRAME_GLOBAL
+    assert air.int_(mav.MAV_CMD_DO_ORBIT, 60.0, math.nan, math.nan, math.nan,
+                    int(lat * 1e7), int(lon * 1e7), 70.0) == A  # relative frame
+    lt = _loiter_of(air)
+    assert not lt.ccw and lt.radius_m == 60.0 and lt.alt_amsl_m == pytest.approx(home + 70.0)
+    air.pump(40.0)
+    g = air.last("GLOBAL_POSITION_INT")
+    n, e = v.ne_of_latlon(g.lat * 1e-7, g.lon * 1e-7)
+    assert abs(math.hypot(n - 200.0, e - 100.0) - 60.0) < 10.0
+
+
+def test_do_reposition_holds_clockwise_at_nav_loiter_rad_as_stock_px4(air: Link) -> None:
+    # stock PX4 takes neither a radius (param3) nor a direction (param4 is a yaw) from it
+    v = air.w.vehicles[0].vehicle
+    lat, lon = v.latlon_of(-100.0, 50.0)
+    assert air.int_(mav.MAV_CMD_DO_REPOSITION, -1.0, 1.0, 45.0, -1.0,
+                    int(lat * 1e7), int(lon * 1e7), 80.0) == A
+    lt = _loiter_of(air)
+    assert v.mode == AUTO_LOITER and not lt.ccw and lt.radius_m == 80.0
+    assert lt.alt_amsl_m == pytest.approx(v.home_alt_amsl_m + 80.0)

@@ -223,9 +223,9 @@ def test_px4_attitude_thrust_on_the_wire(px4_wire, params: Params, value, field)
         <= math.asin(env.climb_max_m_s / 20.0) + EPS
     if field == "turn_rate_rad_s":
         assert abs(roll) == pytest.approx(math.radians(env.bank_max_deg), abs=1e-5)
-    if field == "climb_rate_m_s":
-        expect = math.asin(env.climb_max_m_s / 20.0) if value > 0 \
-            else -math.asin(env.sink_max_m_s / 20.0) + ad.pitch_trim_rad
+    if field == "climb_rate_m_s":  # the clamped climb's path angle + the level trim, clamped
+        up, down = math.asin(env.climb_max_m_s / 20.0), math.asin(env.sink_max_m_s / 20.0)
+        expect = min(max((up if value > 0 else -down) + ad.pitch_trim_rad, -down), up)
         assert pitch == pytest.approx(expect, abs=1e-5)
     if field == "airspeed_m_s":  # PX4 takes no airspeed: the speed loop aims at the clamp
         assert a.thrust == (1.0 if value > 0 else 0.0) or "airspeed" in ad.envelope.clamp_counts

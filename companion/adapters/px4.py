@@ -5,11 +5,19 @@ take an airspeed through offboard setpoints, so this adapter streams at ``stream
 (10-20 Hz) between the 2 Hz solves and holds speed itself:
 
 - ``method="attitude"`` (default): ``SET_ATTITUDE_TARGET`` type_mask 0x07 (attitude +
-  thrust; PX4 SITL tracks it within ~0.2 deg and thrust is throttle directly). Roll =
-  -atan(v w_eff / g) (CCW course rate -> left wing down) with the course-rate loop; pitch = asin(climb / v) + trim + a height
-  loop on z_ref(t) = z at the command + climb (t - t_cmd); thrust = trim + a PI speed loop
-  + a climb feed-forward. PX4 does nothing against a stall here, so the adapter does: below
-  the envelope's minimum airspeed it pitches no higher than level and opens the throttle.
+  thrust; PX4 SITL tracks it within ~0.2 deg and thrust is throttle directly). These
+  setpoints bypass PX4's own TECS, so the adapter does its job (measured in SITL, see
+  docs/results.md):
+  roll = -atan(v w_eff / g) (CCW course rate -> left wing down) with the course-rate loop;
+  pitch = asin(climb / v) + the trim pitch at this airspeed and bank (:func:`trim_pitch`: the
+  angle of attack grows as n / v^2; a fixed trim made a slow, banked plane sink and stop
+  turning) + a PI height loop on z_ref(t) = z at the command + climb (t - t_cmd) - a speed
+  term (too fast noses up, too slow noses down, as TECS trades height for speed: at idle
+  only drag slows the plane); thrust = a feed-forward in commanded airspeed, climb and the
+  turn's induced drag + a PI speed loop that does not wind up at a saturated throttle.
+  The speed aimed at is kept above airspeed_min x sqrt(load factor) (what PX4's TECS does
+  in a bank). PX4 does nothing against a stall here, so the adapter does: below the
+  envelope's minimum airspeed it pitches no higher than level and opens the throttle.
 - ``method="position"``: ``SET_POSITION_TARGET_GLOBAL_INT`` position + velocity at the plan's
   point ``lookahead_s`` ahead (PX4 flies position and position+velocity setpoints; velocity
   alone keeps OFFBOARD but is ignored, measured).
@@ -18,7 +26,8 @@ Pilot authority: the operator enables control by switching PX4 to OFFBOARD (QGro
 mode menu, or ``DO_SET_MODE 1 6``). So that the switch is possible, ``prime`` streams a
 position setpoint at the vehicle's own position while the companion waits (PX4 ignores it
 outside OFFBOARD). Leaving OFFBOARD releases the companion at once. ``hold`` hands back:
-DO_REPOSITION at the orbit centre with the change-mode flag, then DO_SET_MODE AUTO.LOITER.
+DO_ORBIT at the orbit centre (radius -r: counter-clockwise, as the NMPC flies; fixed-wing PX4
+makes it Hold), then DO_SET_MODE AUTO.LOITER.
 """
 
 from __future__ import annotations
@@ -50,6 +59,29 @@ TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048
 TYPE_MASK_POS_ONLY = TYPE_MASK_POS_VEL | 8 | 16 | 32
 METHODS = ("attitude", "position")
 PX4_MAIN_AUTO, PX4_AUTO_LOITER = 4, 3
+HEIGHT_INTEG_M = 5.0  # climb-error integral clamp (m): ki_height x this = its pitch authority
+SPEED_INTEG_M = 10.0  # speed-error integral clamp (m): ki_speed x this = its thrust authority
+SPEED_INTEG_BAND_M_S = 2.0  # the speed integral runs only this close to the commanded speed
+SPEED_PITCH_MAX_RAD = 0.08  # most pitch the speed error may add or take (~1.6 m/s at 20 m/s)
+
+
+def load_factor(bank_rad: float) -> float:
+    """Load factor of a level coordinated turn, 1 / cos(bank), capped at 4 (bank 75 deg)."""
+    return min(1.0 / max(math.cos(bank_rad), 0.25), 4.0)
+
+
+def trim_pitch(pitch_trim_rad: float, alpha_lift_rad: float, trim_airspeed_m_s: float,
+               airspeed_m_s: float, bank_rad: float) -> float:
+    """Pitch attitude above the flight-path angle that holds it at this airspeed and bank.
+
+    The lift coefficient, so the angle of attack above zero lift, grows as n / v^2:
+    alpha = alpha_trim - alpha_lift + alpha_lift n (v_trim / v)^2, and a banked plane's
+    Euler pitch is gamma + alpha cos(bank). ``pitch_trim_rad`` is the level pitch at the
+    trim airspeed, ``alpha_lift_rad`` the angle of attack above zero lift there (relay_uav
+    in JSBSim: -0.006 and 0.078 rad at 20 m/s)."""
+    v = max(airspeed_m_s, 1.0)
+    c = math.cos(bank_rad)
+    return (pitch_trim_rad - alpha_lift_rad) * c + alpha_lift_rad * (trim_airspeed_m_s / v) ** 2
 
 
 class Px4Adapter:
@@ -65,11 +97,18 @@ class Px4Adapter:
         method: str = "attitude",
         stream_hz: float = 10.0,
         lookahead_s: float = 1.0,
-        thrust_trim: float = 0.55,
-        pitch_trim_rad: float = 0.03,
+        thrust_trim: float = 0.56,
+        pitch_trim_rad: float = -0.006,
+        trim_airspeed_m_s: float = 20.0,
+        alpha_lift_rad: float = 0.078,
+        thrust_per_m_s: float = 0.03,
+        thrust_per_climb: float = 0.035,
+        thrust_turn: float = 0.02,
         kp_speed: float = 0.08,
-        ki_speed: float = 0.02,
+        ki_speed: float = 0.04,
         kp_height: float = 0.04,
+        ki_height: float = 0.02,
+        k_speed_pitch: float = 0.04,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"PX4 method {method!r} must be one of {METHODS}")
@@ -81,9 +120,18 @@ class Px4Adapter:
         self.method = method
         self.stream_period_s = 1.0 / stream_hz
         self.lookahead_s = lookahead_s
+        if not (5.0 <= trim_airspeed_m_s <= 60.0 and 0.0 <= alpha_lift_rad <= 0.5):
+            raise ValueError(f"PX4 trim airspeed {trim_airspeed_m_s} m/s must be in 5..60 and "
+                             f"alpha_lift {alpha_lift_rad} rad in 0..0.5")
         self.thrust_trim = thrust_trim
         self.pitch_trim_rad = pitch_trim_rad
-        self.kp_speed, self.ki_speed, self.kp_height = kp_speed, ki_speed, kp_height
+        self.trim_airspeed_m_s = trim_airspeed_m_s
+        self.alpha_lift_rad = alpha_lift_rad
+        self.thrust_per_m_s, self.thrust_per_climb = thrust_per_m_s, thrust_per_climb
+        self.thrust_turn = thrust_turn
+        self.kp_speed, self.ki_speed = kp_speed, ki_speed
+        self.kp_height, self.ki_height = kp_height, ki_height
+        self.k_speed_pitch = k_speed_pitch
         self.envelope = Envelope(params.envelope)
         self.loop = TurnRateLoop()
         self.refused = 0
@@ -93,7 +141,9 @@ class Px4Adapter:
         self._z_cmd = 0.0
         self._plan: tuple[tuple[float, float, float, float], ...] = ()
         self._speed_integ = 0.0
+        self._height_integ = 0.0
         self._last_stream_s = -math.inf
+        self._send_now = False
         self._prime_pos: tuple[float, float, float] | None = None
 
     def in_control(self, mode: str) -> bool:
@@ -102,6 +152,7 @@ class Px4Adapter:
     def engage(self, state: VehicleState, now_s: float) -> list[Sent]:
         self.loop.reset()
         self._speed_integ = 0.0
+        self._height_integ = 0.0
         self._prime_pos = None
         return []
 
@@ -143,13 +194,14 @@ class Px4Adapter:
         self._t_cmd = now_s
         self._z_cmd = state.z_m
         self._plan = plan_xyz_t
-        self._last_stream_s = -math.inf
+        self._send_now = True  # a fresh command goes out at once, whatever the stream rate
         return self.stream(state, now_s)
 
     def stream(self, state: VehicleState | None, now_s: float) -> list[Sent]:
         """The 10-20 Hz setpoint between solves (nothing without a command or a state)."""
         cmd = self._cmd
-        if cmd is None or state is None or now_s - self._last_stream_s < 0.95 * self.stream_period_s:
+        if cmd is None or state is None or (
+                not self._send_now and now_s - self._last_stream_s < 0.95 * self.stream_period_s):
             return []
         if now_s - self._t_cmd > 2.0:  # no fresh command for 2 s: stop (PX4 fails safe)
             self._cmd = None
@@ -160,6 +212,7 @@ class Px4Adapter:
             return []
         dt = max(0.0, now_s - self._last_stream_s) if math.isfinite(self._last_stream_s) else 0.0
         self._last_stream_s = now_s
+        self._send_now = False
         if self.method == "position" and self._plan:
             return [self._stream_position(cmd, now_s)]
         return [self._stream_attitude(cmd, state, now_s, min(dt, 0.5))]
@@ -168,19 +221,43 @@ class Px4Adapter:
                          dt: float) -> Sent:
         clamped: list[str] = []
         env = self.params.envelope
-        v_cmd = self.envelope.airspeed(cmd.airspeed_m_s, clamped)
         v = max(s.airspeed_m_s, 1.0)
-        roll = self.envelope.bank(
-            course_rate_to_roll(self._w_eff, max(v, env.airspeed_min_m_s)), clamped)
+        v_wing = max(v, env.airspeed_min_m_s)
+        roll = self.envelope.bank(course_rate_to_roll(self._w_eff, v_wing), clamped)
+        n = load_factor(roll)
+        # PX4's TECS keeps a banked plane above stall x sqrt(load factor); offboard attitude
+        # setpoints bypass it, so the adapter does the same to the speed it aims at
+        v_floor = env.airspeed_min_m_s * math.sqrt(n)
+        v_cmd = self.envelope.airspeed(cmd.airspeed_m_s, clamped)
+        if v_cmd < v_floor:
+            v_cmd = self.envelope.airspeed(v_floor, clamped)  # never above the envelope
+            clamped.append("turn_min_airspeed")
         climb = self.envelope.climb(plan_climb_rate(cmd, self._plan), clamped)
         age = min(now_s - self._t_cmd, 1.0)
-        z_ref = self._z_cmd + climb * age
-        gamma = math.asin(max(-1.0, min(1.0, climb / max(v, env.airspeed_min_m_s))))
-        pitch = gamma + self.pitch_trim_rad + self.kp_height * (z_ref - s.z_m)
+        z_err = self._z_cmd + climb * age - s.z_m
+        # the climb-rate error's integral (a height error that each command does not reset):
+        # it takes out what the trim pitch model misses
+        climb_meas = s.ground_speed_m_s * math.tan(max(-1.2, min(1.2, s.gamma_rad)))
+        if math.isfinite(climb_meas):  # a bad measurement never poisons the integral
+            self._height_integ = min(max(self._height_integ + (climb - climb_meas) * dt,
+                                         -HEIGHT_INTEG_M), HEIGHT_INTEG_M)
+        gamma = math.asin(max(-1.0, min(1.0, climb / v_wing)))
+        pitch = gamma + trim_pitch(self.pitch_trim_rad, self.alpha_lift_rad,
+                                   self.trim_airspeed_m_s, v_wing, roll) \
+            + self.kp_height * z_err + self.ki_height * self._height_integ
         err = v_cmd - s.airspeed_m_s
-        self._speed_integ = min(max(self._speed_integ + err * dt, -10.0), 10.0)
-        thrust = self.thrust_trim + self.kp_speed * err + self.ki_speed * self._speed_integ \
-            + 0.5 * math.sin(gamma)
+        vt = self.trim_airspeed_m_s
+        thrust = self.thrust_trim + self.thrust_per_m_s * (v_cmd - vt) \
+            + self.thrust_per_climb * climb + self.thrust_turn * (n * n - 1.0) * (vt / v_wing) ** 2 \
+            + self.kp_speed * err + self.ki_speed * self._speed_integ
+        # the speed integral stops growing while the throttle is saturated its way (no wind-up)
+        # and only near the commanded speed (a big step is the P term's: no overshoot)
+        excess = thrust - min(max(thrust, 0.0), 1.0)
+        if abs(err) < SPEED_INTEG_BAND_M_S and (excess == 0.0 or (excess > 0.0) != (err > 0.0)):
+            self._speed_integ = min(max(self._speed_integ + err * dt, -SPEED_INTEG_M), SPEED_INTEG_M)
+        # and the pitch trades height for speed as TECS does (the throttle alone is slow:
+        # drag is all that slows a plane at idle): too fast noses up, too slow noses down
+        pitch -= max(-SPEED_PITCH_MAX_RAD, min(SPEED_PITCH_MAX_RAD, self.k_speed_pitch * err))
         if s.airspeed_m_s < env.airspeed_min_m_s:  # stall guard: PX4 will not do it for us
             pitch = min(pitch, 0.0)
             thrust = 1.0
@@ -237,12 +314,14 @@ class Px4Adapter:
         """Hand back: PX4 Hold (AUTO.LOITER) at the last orbit centre."""
         self.release()
         lat, lon, alt_m = hold_target(self.origin, orbit)
-        self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL, -1.0,
-                              float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), orbit.radius_m,
-                              math.nan, lat, lon, alt_m)
+        # fixed-wing DO_ORBIT is Hold about the point (Commander switches to AUTO.LOITER) with
+        # radius |param1|, counter-clockwise for param1 < 0, like the NMPC's orbits; PX4's
+        # DO_REPOSITION would loiter clockwise at NAV_LOITER_RAD (it takes neither from it)
+        self.port.command_int(mav.MAV_CMD_DO_ORBIT, mav.MAV_FRAME_GLOBAL, -orbit.radius_m,
+                              math.nan, math.nan, math.nan, lat, lon, alt_m)
         self.port.command_long(mav.MAV_CMD_DO_SET_MODE,
                                float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                float(PX4_MAIN_AUTO), float(PX4_AUTO_LOITER))
-        return [Sent("reposition_and_hold", {"lat_e7": float(lat), "lon_e7": float(lon),
-                                             "alt_amsl_m": alt_m,
-                                             "custom_mode": float(px4_custom_mode(4, 3))})]
+        return [Sent("orbit_and_hold", {"lat_e7": float(lat), "lon_e7": float(lon),
+                                        "alt_amsl_m": alt_m, "radius_m": -orbit.radius_m,
+                                        "custom_mode": float(px4_custom_mode(4, 3))})]

@@ -73,6 +73,18 @@ class Setpoint:
     course_rad: float = 0.0
 
 
+def command_alt_amsl(v: Vehicle, c: Cmd) -> float:
+    """A DO_ORBIT/DO_REPOSITION altitude: AMSL in the global frames, above home in the
+    relative ones (COMMAND_LONG is relative); not finite (or not above ground) keeps the
+    current altitude."""
+    if c.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
+        if math.isfinite(c.z) and c.z > v.home_alt_amsl_m:
+            return float(c.z)
+    elif math.isfinite(c.z) and c.z > 0:
+        return v.home_alt_amsl_m + float(c.z)
+    return v.state().alt_amsl_m
+
+
 class Px4:
     name = "px4"
     VERSION = (1, 15, 0)
@@ -82,6 +94,7 @@ class Px4:
         self.sp: Setpoint | None = None
         self.att_roll = 0.0
         self.att_pitch = 0.0
+        self._air_start = False
 
     def default_params(self) -> dict[str, float]:
         return dict(DEFAULT_PARAMS)
@@ -90,7 +103,21 @@ class Px4:
         return px4_mode(MANUAL)
 
     def air_start_mode(self, v: Vehicle) -> int:
+        self._air_start = True  # the first step puts the loiter circle through the start
         return AUTO_LOITER
+
+    def _air_start_loiter(self, v: Vehicle, st: FdmState) -> None:
+        """An air start (a test convenience, not a PX4 feature) flies on in Hold along a
+        NAV_LOITER_RAD circle (clockwise, PX4's default) through the start point and tangent
+        to the start heading, instead of banking hard onto a circle centred on itself."""
+        self._air_start = False
+        if v.mode != AUTO_LOITER or v.loiter is None:
+            return
+        n, e = v.ne_of(st)
+        r = abs(v.params["NAV_LOITER_RAD"])
+        right = st.yaw_rad + math.pi / 2.0  # clockwise: the centre is off the right wing
+        v.loiter = LoiterTarget(n + r * math.cos(right), e + r * math.sin(right),
+                                v.loiter.alt_amsl_m, r)
 
     def mode_name(self, mode: int) -> str:
         main, sub = (mode >> 16) & 0xFF, (mode >> 24) & 0xFF
@@ -233,9 +260,8 @@ class Px4:
                 v.set_mode(AUTO_LOITER)
             n, e = v.ne_of_latlon(lat, lon)
             r = abs(c.p1) if math.isfinite(c.p1) and c.p1 != 0 else v.params["NAV_LOITER_RAD"]
-            alt = v.home_alt_amsl_m + c.z if math.isfinite(c.z) and c.z > 0 \
-                else v.state().alt_amsl_m
-            v.loiter = LoiterTarget(n, e, alt, r, ccw=math.isfinite(c.p1) and c.p1 < 0)
+            v.loiter = LoiterTarget(n, e, command_alt_amsl(v, c), r,
+                                    ccw=math.isfinite(c.p1) and c.p1 < 0)
             return ACCEPTED
         if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
             return self.try_mode(v, AUTO_LOITER)
@@ -248,13 +274,13 @@ class Px4:
             lat, lon = (c.x * 1e-7, c.y * 1e-7) if c.is_int else (c.x, c.y)
             if not (math.isfinite(lat) and math.isfinite(lon)) or not (-90 <= lat <= 90):
                 return DENIED
-            st = v.state()
-            alt = v.home_alt_amsl_m + c.z if math.isfinite(c.z) and c.z > 0 else st.alt_amsl_m
+            alt = command_alt_amsl(v, c)
             if v.mode != AUTO_LOITER:
                 v.set_mode(AUTO_LOITER)
             n, e = v.ne_of_latlon(lat, lon)
-            r = c.p3 if math.isfinite(c.p3) and c.p3 > 0 else v.params["NAV_LOITER_RAD"]
-            v.loiter = LoiterTarget(n, e, alt, r)
+            # stock PX4 takes neither radius (param3) nor direction (param4 is a yaw) from
+            # DO_REPOSITION: Hold at NAV_LOITER_RAD, clockwise (navigator_main.cpp)
+            v.loiter = LoiterTarget(n, e, alt, abs(v.params["NAV_LOITER_RAD"]))
             return ACCEPTED
         return UNSUPPORTED
 
@@ -301,6 +327,8 @@ class Px4:
 
     # --- flying ----------------------------------------------------------------------------------
     def demand(self, v: Vehicle, st: FdmState, dt: float) -> Demand:
+        if self._air_start:
+            self._air_start_loiter(v, st)
         trim = clamp_airspeed(v, v.params["FW_AIRSPD_TRIM"])
         mode = v.mode
         if mode == MODE_OFFBOARD and not self.offboard_signal(v):
