@@ -18,6 +18,7 @@ import argparse
 import math
 import statistics
 import struct
+import time
 import timeit
 from array import array
 from functools import partial
@@ -82,28 +83,40 @@ def _lookup_us(table: OrbitTable, n: int, rng: np.random.Generator) -> float:
 
 
 def lookup_compare(table: OrbitTable, sizes: tuple[int, ...] = (1, 6, 7, 12),
-                   rounds: int = 15, seed: int = 0) -> dict[int, tuple[float, float]]:
-    """Median us per call of (current lookup, previous small-N path) for each N, the two
-    timed in alternation (``rounds`` x ``20000 // N`` calls each) so load hits both alike."""
+                   rounds: int = 61, seed: int = 0) -> dict[int, dict[str, float]]:
+    """Per N, us per call of the current lookup (``now``) and of the previous small-N path
+    (``before``): the medians over ``rounds`` blocks of ``3000 // N`` calls, the two timed
+    in alternation (a few ms per block) so the other processes' load hits both alike; by
+    wall clock (``*_wall``) and by this process's CPU clock (``*_cpu``: time spent
+    descheduled on the shared box does not count, cache and frequency effects still do)."""
     rng = np.random.default_rng(seed)
-    res: dict[int, tuple[float, float]] = {}
+    res: dict[int, dict[str, float]] = {}
     for n in sizes:
         q = _queries(table, n, rng)
-        number = max(20, 20000 // n)
-        new_t: list[float] = []
-        old_t: list[float] = []
-        now = timeit.Timer(partial(table.lookup, q))
-        before = timeit.Timer(partial(_lookup_before, table, q))
+        number = max(20, 3000 // n)
+        t: dict[str, list[float]] = {k: [] for k in ("now_wall", "before_wall", "now_cpu",
+                                                      "before_cpu")}
+        timers = {
+            "now_wall": timeit.Timer(partial(table.lookup, q)),
+            "before_wall": timeit.Timer(partial(_lookup_before, table, q)),
+            "now_cpu": timeit.Timer(partial(table.lookup, q), timer=time.process_time),
+            "before_cpu": timeit.Timer(partial(_lookup_before, table, q), timer=time.process_time),
+        }
         for _ in range(rounds):
-            new_t.append(now.timeit(number))
-            old_t.append(before.timeit(number))
-        res[n] = (statistics.median(new_t) / number * 1e6, statistics.median(old_t) / number * 1e6)
+            for k, tm in timers.items():
+                t[k].append(tm.timeit(number))
+        res[n] = {k: statistics.median(v) / number * 1e6 for k, v in t.items()}
     return res
 
 
-def _compare_rows(cmp: dict[int, tuple[float, float]]) -> list[list[Any]]:
-    return [[f"lookup N={n}: now / before (same run)", f"{a:.2f} / {b:.2f} (x{b / a:.2f})",
-             "us/call"] for n, (a, b) in cmp.items()]
+def _compare_rows(cmp: dict[int, dict[str, float]]) -> list[list[Any]]:
+    rows: list[list[Any]] = []
+    for n, r in cmp.items():
+        for clock in ("wall", "cpu"):
+            a, b = r[f"now_{clock}"], r[f"before_{clock}"]
+            rows.append([f"lookup N={n} ({clock} clock): now / before, same run",
+                         f"{a:.2f} / {b:.2f} (x{b / a:.2f})", "us/call"])
+    return rows
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -156,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.bench.bench_tables")
     ap.add_argument("--lookup", nargs="?", const=str(OUT), metavar="TABLE",
                     help="time only the lookup on an existing table (default: %(const)s)")
-    ap.add_argument("--rounds", type=int, default=15, help="timing rounds per size")
+    ap.add_argument("--rounds", type=int, default=61, help="timing blocks per size and path")
     args = ap.parse_args(argv)
     if args.lookup is None:
         ap.error("give --lookup [TABLE] (the full benchmark runs as 'python -m sim.bench tables')")
