@@ -225,10 +225,16 @@ def _segments(path: Path) -> list[list[dict[str, Any]]]:
     return segs
 
 
-def _sent(row: dict[str, Any], kind: str, key: str) -> float | None:
+# what the adapters log as sent (kind, field): ArduPlane roll override / PX4 attitude+thrust
+ROLL = (("attitude_override", "roll_rad"), ("attitude_thrust", "roll_rad"))
+SPEED = (("change_speed", "airspeed_m_s"), ("attitude_thrust", "airspeed_cmd_m_s"))
+
+
+def _sent(row: dict[str, Any], what: tuple[tuple[str, str], ...]) -> float | None:
     for s in row.get("sent", []):
-        if s.get("kind") == kind and key in s:
-            return float(s[key])
+        for kind, key in what:
+            if s.get("kind") == kind and key in s:
+                return float(s[key])
     return None
 
 
@@ -236,8 +242,8 @@ def _outside_envelope(rows: list[dict[str, Any]], env: Any) -> int:
     bad = 0
     lim = math.radians(env.bank_max_deg) + 1e-4  # (the log rounds to 4 dp)
     for r in rows:
-        roll = _sent(r, "attitude_override", "roll_rad")
-        v = _sent(r, "change_speed", "airspeed_m_s")
+        roll = _sent(r, ROLL)
+        v = _sent(r, SPEED)
         if roll is not None and abs(roll) > lim:
             bad += 1
         if v is not None and not env.airspeed_min_m_s - 1e-3 <= v <= env.airspeed_max_m_s + 1e-3:
@@ -282,7 +288,7 @@ def max_roll_step(rows: list[dict[str, Any]]) -> float | None:
     prev: tuple[int, float] | None = None
     best: float | None = None
     for r in rows:
-        v = _sent(r, "attitude_override", "roll_rad")
+        v = _sent(r, ROLL)
         if v is None:
             continue
         if prev is not None and r["tick"] == prev[0] + 1:
@@ -294,16 +300,17 @@ def max_roll_step(rows: list[dict[str, Any]]) -> float | None:
 
 def _step(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> dict[str, Any]:
     """The restarted companion's first commands against its last one before the kill."""
-    def last_of(rows: list[dict[str, Any]], kind: str, key: str) -> float | None:
-        vals = [v for r in rows if (v := _sent(r, kind, key)) is not None]
+    def last_of(rows: list[dict[str, Any]], what: tuple[tuple[str, str], ...]) -> float | None:
+        vals = [v for r in rows if (v := _sent(r, what)) is not None]
         return vals[-1] if vals else None
 
-    def first_of(rows: list[dict[str, Any]], kind: str, key: str, n: int = 1) -> list[float]:
-        return [v for r in rows if (v := _sent(r, kind, key)) is not None][:n]
+    def first_of(rows: list[dict[str, Any]], what: tuple[tuple[str, str], ...],
+                 n: int = 1) -> list[float]:
+        return [v for r in rows if (v := _sent(r, what)) is not None][:n]
 
     out: dict[str, Any] = {}
-    roll_a = last_of(before, "attitude_override", "roll_rad")
-    roll_b = first_of(after, "attitude_override", "roll_rad", 6)
+    roll_a = last_of(before, ROLL)
+    roll_b = first_of(after, ROLL, 6)
     if roll_a is not None and roll_b:
         out["roll_before_deg"] = round(math.degrees(roll_a), 2)
         out["roll_first_deg"] = [round(math.degrees(v), 2) for v in roll_b]  # first 3 s
@@ -316,8 +323,8 @@ def _step(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> dict[str
     if wa and wb:
         out["turn_rate_before_rad_s"], out["turn_rate_first_rad_s"] = wa[-1], wb[0]
         out["turn_rate_step_rad_s"] = round(abs(wb[0] - wa[-1]), 4)
-    va = last_of(before, "change_speed", "airspeed_m_s")
-    vb = first_of(after, "change_speed", "airspeed_m_s")
+    va = last_of(before, SPEED)
+    vb = first_of(after, SPEED)
     if va is not None and vb:
         out["airspeed_step_m_s"] = round(abs(vb[0] - va), 3)
     return out

@@ -9,6 +9,9 @@ relay-companion run with the NMPC, each its own OS process) in which
   alone (degraded, pair_missing) and picks the pair up again; uav2's new process re-engages
   and its first commands continue from where the aircraft is (bank slew) without a jump.
 
+The same two faults on the PX4 personality (25 s): the GCS restart holds in OFFBOARD; the
+dead companion's UAV fails safe to AUTO.RTL and the restarted companion does not fight it.
+
 Asserted on the companions' tick logs (state and what was sent, every tick), the world's
 ground truth and the report's ``faults`` section. Plus every rejection of a bad fault.
 """
@@ -40,6 +43,8 @@ from sim.mission_procs import MissionError
 DURATION_S = 30.0
 SPEEDUP = 3.0
 FAULTS = (KillRestart("gcs", 4.0, 6.0), KillRestart("uav2", 18.0, 1.0))
+PX4_DURATION_S = 25.0
+PX4_FAULTS = (KillRestart("gcs", 4.0, 6.0), KillRestart("uav2", 14.0, 2.0))
 
 
 # --- rejections (no processes) ---------------------------------------------------------------
@@ -100,26 +105,45 @@ def test_cli_refuses_a_bad_fault(capsys: pytest.CaptureFixture[str]) -> None:
 
 # --- the real mission -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def flown(tmp_path_factory: pytest.TempPathFactory) -> tuple[MissionRun, dict[str, Any]]:
+def table(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small orbit table covering the route's first 45 s (built by the real CLI)."""
     from sim.mission import load_case_route
-    from sim.report import write_report
 
-    tmp = tmp_path_factory.mktemp("faultmission")
     route = load_case_route("case1")
     xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
     lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
-    table = tmp / "case1-area.tbl"
+    path = tmp_path_factory.mktemp("faulttable") / "case1-area.tbl"
     res = subprocess.run(
-        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(table),
+        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(path),
          "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
          "--no-progress"], capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-2000:]
-    cfg = MissionConfig(case="case1", guidance="nmpc", table_path=table, out_dir=tmp / "run",
-                        duration_s=DURATION_S, speedup=SPEEDUP, relay=False, monitor=False,
-                        progress=False, faults=FAULTS)
+    return path
+
+
+def _fly(table: Path, out: Path, personality: str, duration_s: float,
+         faults: tuple[KillRestart, ...]) -> tuple[MissionRun, dict[str, Any]]:
+    from sim.report import write_report
+
+    cfg = MissionConfig(case="case1", guidance="nmpc", personality=personality,
+                        table_path=table, out_dir=out, duration_s=duration_s, speedup=SPEEDUP,
+                        relay=False, monitor=False, progress=False, faults=faults)
     run = run_mission(cfg)
-    doc = add_to_report(run, write_report(run, plots=False))
-    return run, doc
+    return run, add_to_report(run, write_report(run, plots=False))
+
+
+@pytest.fixture(scope="module")
+def flown(table: Path, tmp_path_factory: pytest.TempPathFactory
+          ) -> tuple[MissionRun, dict[str, Any]]:
+    return _fly(table, tmp_path_factory.mktemp("faultmission") / "run", "ardupilot",
+                DURATION_S, FAULTS)
+
+
+@pytest.fixture(scope="module")
+def flown_px4(table: Path, tmp_path_factory: pytest.TempPathFactory
+              ) -> tuple[MissionRun, dict[str, Any]]:
+    return _fly(table, tmp_path_factory.mktemp("faultpx4") / "run", "px4", PX4_DURATION_S,
+                PX4_FAULTS)
 
 
 def _ticks(run: MissionRun, name: str) -> list[dict[str, Any]]:
@@ -159,9 +183,7 @@ def test_every_fault_happened_as_scheduled(flown: tuple[MissionRun, dict[str, An
         doc["faults"]["events"], default=str))
 
 
-def test_gcs_restart_holds_then_reengages(flown: tuple[MissionRun, dict[str, Any]]) -> None:
-    run, doc = flown
-    ev = doc["faults"]["events"][0]
+def _check_gcs_restart(run: MissionRun, ev: dict[str, Any]) -> None:
     cp = run.params.companion
     # the track was gone longer than track_predict_s, shorter than track_hold_s
     assert cp.track_predict_s < ev["track_or_status_gap_s"] < cp.track_hold_s
@@ -181,6 +203,11 @@ def test_gcs_restart_holds_then_reengages(flown: tuple[MissionRun, dict[str, Any
         assert u["engaged_after_up_s"] is not None and u["engaged_after_up_s"] <= 2.0
         after = u["ticks_after"]
         assert after.get("engaged", 0) >= 0.8 * sum(after.values()), after
+
+
+def test_gcs_restart_holds_then_reengages(flown: tuple[MissionRun, dict[str, Any]]) -> None:
+    run, doc = flown
+    _check_gcs_restart(run, doc["faults"]["events"][0])
 
 
 def test_pair_companion_restart(flown: tuple[MissionRun, dict[str, Any]]) -> None:
@@ -253,3 +280,45 @@ def test_out_of_communication_is_reported_per_fault(
         assert 0 <= oc["both"] <= min(oc["per_uav"])
     print("FAULT-MISSION", json.dumps({e["fault"]: e["out_of_comm_window"]
                                        for e in sec["events"]}), "run", sec["out_of_comm_run"])
+
+
+# --- PX4: the same faults, the autopilot's own failsafe -------------------------------------
+def test_px4_gcs_restart_holds_in_offboard(flown_px4: tuple[MissionRun, dict[str, Any]]) -> None:
+    """The setpoint stream goes on while the companions hold: PX4 stays in OFFBOARD."""
+    run, doc = flown_px4
+    ev = doc["faults"]["events"][0]
+    assert ev["result"] == "up" and ev["exit_code"] == -9
+    _check_gcs_restart(run, ev)
+    s = run.truth.samples
+    lo, hi = ev["window_s"]
+    for _, sid in FOLLOWERS:
+        assert {m for t, m in zip(s.t_s, s.mode[sid]) if lo <= t <= hi} == {"OFFBOARD"}
+
+
+def test_px4_dead_companion_fails_safe_and_the_new_one_does_not_fight(
+        flown_px4: tuple[MissionRun, dict[str, Any]]) -> None:
+    """PX4 leaves OFFBOARD for AUTO.RTL COM_OF_LOSS_T (1 s) after the dead companion's stream
+    stops; the restarted companion then waits (it never had the mode) and sends nothing but
+    the priming setpoint PX4 ignores outside OFFBOARD, until the operator gives OFFBOARD
+    back (nobody does here); uav1 flies on alone."""
+    run, doc = flown_px4
+    ev = doc["faults"]["events"][1]
+    cp = run.params.companion
+    assert ev["result"] == "up" and ev["exit_code"] == -9
+    s = run.truth.samples
+    kill = ev["kill_s"]
+    modes2 = list(zip(s.t_s, s.mode[2], strict=True))
+    assert {m for t, m in modes2 if t < kill} == {"OFFBOARD"}
+    assert {m for t, m in modes2 if t >= kill + 1.0 + 1.0} == {"AUTO.RTL"}
+    assert set(s.mode[1]) == {"OFFBOARD"}
+    new = [r for r in _ticks(run, "uav2") if r["t"] >= ev["restart_sim_s"]]
+    assert new and all(r["state"] == "waiting" and "AUTO.RTL" in " ".join(r["reasons"])
+                       for r in new), {(r["state"], *r["reasons"]) for r in new}
+    assert not any("cmd" in r for r in new)
+    assert {x["kind"] for r in new for x in r.get("sent", [])} <= {"position_target"}
+    rows1 = [r for r in _ticks(run, "uav1") if r["t"] >= ev["kill_sim_s"] + 2 * cp.tick_s]
+    assert rows1 and all(r["state"] == "degraded" and "pair_missing" in r["reasons"]
+                         and "cmd" in r for r in rows1)
+    u1 = ev["uavs"]["uav1"]
+    assert u1["outside_envelope"] == 0 and not u1["handed_back"]
+    assert u1["longest_command_gap_s"] <= 2 * cp.tick_s + 0.05
