@@ -126,6 +126,7 @@ class Companion:
         self._seq = 0
         self._last_text = ("", -math.inf)
         self._released_s = math.inf
+        self._t_first: float | None = None  # this companion's first tick (clock time)
 
     # --- helpers --------------------------------------------------------------------------
     def mission_now(self) -> float:
@@ -159,6 +160,14 @@ class Companion:
             return PairPlan(stamp_s=float(t[0]), ts_s=ts, xyz_m=res)
         except GuidanceError:
             return None
+
+    def _pair_pending(self, pair: PairPlan | None, now_s: float) -> bool:
+        """The pair is alive but no plan of it yet, early after this companion's start."""
+        if self._t_first is None:
+            self._t_first = now_s
+        if pair is not None or not self.expect_pair or self.bus is None:
+            return False
+        return bool(self.bus.pair_alive) and now_s - self._t_first < self.p.companion.pair_timeout_s
 
     def _adapter(self) -> Adapter | None:
         kind = self.link.autopilot
@@ -223,6 +232,7 @@ class Companion:
             have_orbit=lookup is not None,
             orbit_now_valid=now_valid,
             pair_ok=pair is not None or not self.expect_pair,
+            pair_pending=self._pair_pending(pair, t0),
         )
         d = self.supervisor.step(obs)
         self.link.system_status = MAV_STATE[d.state]

@@ -4,7 +4,8 @@ States (``State``) and what the companion does in each:
 
 - ``starting``: no autopilot heard yet. Sends nothing but its heartbeat.
 - ``waiting``: autopilot up but not in the control mode (GUIDED / OFFBOARD), or no convoy
-  track, vehicle state or valid orbit yet. Sends no guidance (PX4: primes the setpoint
+  track, vehicle state or valid orbit yet, or (for at most ``pair_timeout_s`` after start)
+  the pair UAV is alive but its first plan has not arrived. Sends no guidance (PX4: primes the setpoint
   stream that OFFBOARD needs, which PX4 ignores outside OFFBOARD).
 - ``engaged``: commanding; ``degraded``: commanding with a named degradation:
   ``track_stale`` (predicting from the last track, up to ``track_predict_s``),
@@ -70,6 +71,9 @@ class Observation:
     have_orbit: bool  # a valid orbit is held (now or earlier)
     orbit_now_valid: bool  # the convoy's current cell has a valid orbit
     pair_ok: bool
+    # the pair UAV is alive (liveliness) but its first plan has not arrived yet, and this
+    # companion started less than pair_timeout_s ago: do not engage blind to it
+    pair_pending: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,4 +162,8 @@ class Supervisor:
             reasons.append("pair_missing")
         if not o.orbit_now_valid:
             reasons.append("outside_table")
+        if o.pair_pending and prev not in COMMANDING:
+            # a restarted companion that engaged before hearing its pair's plan planned
+            # through the pair's airspace and swung hard away one tick later
+            return State.WAITING, ("pair UAV alive: waiting for its first plan",)
         return (State.DEGRADED if reasons else State.ENGAGED), tuple(reasons)

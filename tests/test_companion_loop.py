@@ -477,3 +477,38 @@ def test_statustext_on_every_state_change_but_not_flooded_by_flapping(rig, param
     link.vs = replace(link.vs, mode="FBWA")
     tick(comp, clock)
     assert "released" in link.texts[-1]  # a real change is said at once
+
+
+def test_restart_waits_for_a_living_pairs_first_plan_but_not_for_long(rig, params):
+    """A restarted companion whose pair is alive does not engage blind to the pair's plan
+    (it would plan through the pair's airspace); it waits at most pair_timeout_s."""
+    comp, clock, link, bus, _ = rig
+    feed(bus, clock, pair=False)  # pair alive (liveliness), no plan heard yet
+    d = tick(comp, clock)
+    assert d.state == State.WAITING and "waiting for its first plan" in d.text
+    assert link.of("attitude") == []
+    feed(bus, clock, pair=True)  # the plan arrives: engage with it
+    assert tick(comp, clock).state == State.ENGAGED
+
+
+def test_a_pair_that_never_plans_delays_engagement_by_pair_timeout_only(rig, params):
+    comp, clock, link, bus, _ = rig
+    states = []
+    while clock.now() - 100.0 < params.companion.pair_timeout_s + 1.0:
+        feed(bus, clock, pair=False)
+        states.append(tick(comp, clock).state)
+    n_wait = int(params.companion.pair_timeout_s / params.companion.tick_s)
+    assert states[:n_wait] == [State.WAITING] * n_wait
+    assert states[-1] == State.DEGRADED and "pair_missing" in comp.supervisor.reasons
+    assert link.of("attitude")
+
+
+def test_no_waiting_without_a_living_pair_or_once_commanding(rig):
+    comp, clock, _link, bus, _ = rig
+    bus.pair_alive = False
+    feed(bus, clock, pair=False)
+    d = tick(comp, clock)
+    assert d.state == State.DEGRADED and "pair_missing" in d.reasons  # alone at once
+    bus.pair_alive = True  # the pair comes up, without a plan yet: keep commanding
+    feed(bus, clock, pair=False)
+    assert tick(comp, clock).state == State.DEGRADED

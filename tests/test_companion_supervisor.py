@@ -103,3 +103,13 @@ def test_bad_thresholds(params):
     c = dataclasses.replace(params.companion, track_predict_s=20.0, track_hold_s=10.0)
     with pytest.raises(ValueError, match="track_predict_s"):
         Supervisor(c)
+
+
+def test_pair_pending_holds_engagement_only_before_commanding(sup):
+    pending = obs(pair_ok=False, pair_pending=True)
+    d = sup.step(pending)
+    assert d.state == State.WAITING and not d.command and "first plan" in d.text
+    d = sup.step(OK)
+    assert d.state == State.ENGAGED
+    d = sup.step(pending)  # already commanding: a late pair plan is only a degradation
+    assert d.state == State.DEGRADED and d.command and "pair_missing" in d.reasons
