@@ -61,6 +61,8 @@ _SCALAR_MAX = 12
 _UNPACK4 = struct.Struct("<4f").unpack_from
 _PACK = [struct.Struct(f"={4 * n}d").pack for n in range(_SCALAR_MAX + 1)]
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
+_NDARRAY = np.ndarray
+_F64 = np.dtype(np.float64)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -466,13 +468,14 @@ class OrbitTable:
         with NaN fields. Few positions take a plain-Python path (cheaper than numpy's
         per-call overhead), many a vectorised one; both give identical results.
         """
-        xy = np.asarray(xy_m, dtype=np.float64)
+        # a float64 ndarray as is (np.asarray's own check costs ~0.2 us of a ~8 us call)
+        xy = xy_m if type(xy_m) is _NDARRAY and xy_m.dtype is _F64 else np.asarray(xy_m, _F64)
         shape = xy.shape
         if len(shape) != 2 or shape[1] != 2:
             if shape != (2,):
                 raise ValueError(f"lookup: xy_m must be (N, 2), got shape {np.shape(xy_m)}")
             xy = xy.reshape(1, 2)
-        if len(xy) <= _SCALAR_MAX and self._open:
+        if xy.shape[0] <= _SCALAR_MAX and self._open:
             return self._lookup_scalar(xy)
         return self._lookup_vec(xy)
 
@@ -505,7 +508,7 @@ class OrbitTable:
         n = len(out) >> 2
         # one struct pack into a fresh (writable) buffer: cheaper than array('d', list) or
         # np.array(list) for a few dozen floats
-        a: FloatArray = np.ndarray((n, 4), np.float64, bytearray(_PACK[n](*out)))
+        a: FloatArray = _NDARRAY((n, 4), _F64, bytearray(_PACK[n](*out)))
         at = a.T  # integer rows of the transpose: cheaper views than a[:, 2]
         std = at[3]
         valid: BoolArray = std == std  # std is NaN exactly where invalid

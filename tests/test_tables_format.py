@@ -195,6 +195,25 @@ def test_fast_lookup_constructor_matches_the_dataclass():
         got.height_m = h  # type: ignore[misc]
 
 
+def test_lookup_input_types_agree(table_path):
+    """float64 arrays go straight in; lists, ints, float32, big-endian and non-contiguous
+    inputs are converted first and give the same orbits."""
+    xy = np.array([[-20.0, 35.5], [0.0, 40.0], [12.0, 60.0], [51.0, 70.0]])
+    with OrbitTable.load(table_path) as t:
+        want = t.lookup(xy)
+        wide = np.zeros((4, 4))
+        wide[:, ::2] = xy
+        for other in (xy.tolist(), xy.astype(">f8"), xy.astype(np.float32), xy.astype(int),
+                      wide[:, ::2]):
+            got = t.lookup(other)  # type: ignore[arg-type]
+            ref = t.lookup(np.asarray(other, dtype=np.float64))
+            assert np.array_equal(got.valid, ref.valid)
+            assert np.array_equal(got.height_m, ref.height_m, equal_nan=True)
+            assert np.array_equal(got.centre_xy_m, ref.centre_xy_m, equal_nan=True)
+        assert np.array_equal(t.lookup(xy.astype(">f8")).height_m, want.height_m, equal_nan=True)
+        assert np.array_equal(t.lookup(wide[:, ::2]).height_m, want.height_m, equal_nan=True)
+
+
 def test_lookup_shapes(table_path):
     with OrbitTable.load(table_path) as t:
         assert t.lookup(np.array([0.0, 40.0])).valid.shape == (1,)
