@@ -317,8 +317,8 @@ def markdown_line(section: dict[str, Any]) -> str:
         if c in ("climb_lag", "too_high") and d["dz_m"]:
             ext = f", dz {d['dz_m']['min']:+.0f}..{d['dz_m']['max']:+.0f} m"
             if d.get("climb_cmd_m_s") and d.get("climb_m_s"):
-                ext += (f", climbing {d['climb_m_s']['median']:.1f} m/s of "
-                        f"{d['climb_cmd_m_s']['median']:.1f} asked")
+                ext += (f", median climb {d['climb_m_s']['median']:.1f} m/s (asked "
+                        f"{d['climb_cmd_m_s']['median']:.1f})")
         elif c in ("horizontal", "height_and_horizontal") and d["dr_m"]:
             ext = f", dr {d['dr_m']['min']:+.0f}..{d['dr_m']['max']:+.0f} m"
         parts.append(f"{CAUSE_LABELS[c]} {n}{ext}")

@@ -221,3 +221,20 @@ def test_climb_response_gain(params) -> None:
     cr = climb_response(res, ticks, tick_offset_s=10.0)
     assert cr["gain"][0] == pytest.approx(0.3) and cr["ticks"] == [3, 0]
     assert cr["gain"][1] is None
+
+
+def test_report_markdown_carries_the_causes_line(params) -> None:
+    from sim.report import markdown
+
+    rule = _rule()
+    res = _result([[CX + 45.0, CY, 30.0]])
+    sec = summarise(classify(res, params, _vis(res, rule), rule), 2)
+    sec["climb_response"] = {"gain": [0.25, 0.5], "ticks": [10, 10], "min_ask_m_s": 1.0}
+    doc = {"run": {"case": "case1", "guidance": "nmpc", "personality": "ardupilot",
+                   "duration_s": 70.0, "t0_sim_s": 16.0, "wall_s": 30.0, "sim_rate": 4.0,
+                   "ts_s": 0.5},
+           "metrics": {"out_of_comm": [1, 0, 0], "out_of_comm_causes": sec}}
+    md = markdown(doc)
+    assert "- out-of-communication causes (UAV1/UAV2): UAV below the orbit height (climb lag) " \
+           "1/0, dz -30..-30 m" in md
+    assert "climb flown / asked (gain) 0.25/0.50" in md
