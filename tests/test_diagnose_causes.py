@@ -238,3 +238,22 @@ def test_report_markdown_carries_the_causes_line(params) -> None:
     assert "- out-of-communication causes (UAV1/UAV2): UAV below the orbit height (climb lag) " \
            "1/0, dz -30..-30 m" in md
     assert "climb flown / asked (gain) 0.25/0.50" in md
+
+
+def test_cli_rejections(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from sim.diagnose import main
+
+    assert main(["kinematic", "case1", "--table", str(tmp_path / "none.tbl")]) == 2
+    assert "no table" in capsys.readouterr().err
+    assert main(["mission", str(tmp_path)]) == 2
+    assert "no " in capsys.readouterr().err
+    (tmp_path / "metrics.json").write_text(json.dumps({"metrics": {"out_of_comm": [0, 0, 0]}}))
+    assert main(["mission", str(tmp_path)]) == 2
+    assert "has no out_of_comm_causes" in capsys.readouterr().err
+    sec = summarise([], 2)
+    (tmp_path / "metrics.json").write_text(json.dumps(
+        {"metrics": {"out_of_comm": [0, 0, 0], "out_of_comm_causes": sec}}))
+    assert main(["mission", str(tmp_path)]) == 0
+    assert "none out" in capsys.readouterr().out
