@@ -41,6 +41,10 @@ DEFAULT_PARAMS = {
     "ROLL_LIMIT_DEG": 45.0, "PTCH_LIM_MAX_DEG": 20.0, "PTCH_LIM_MIN_DEG": -25.0,
     "TECS_CLMB_MAX": 5.0, "TECS_SINK_MAX": 5.0, "TKOFF_ALT": 50.0, "WP_LOITER_RAD": 60.0,
     "RTL_ALTITUDE": 100.0, "NAVL1_PERIOD": 17.0, "NAVL1_DAMPING": 0.75, "FS_GCS_ENABL": 0.0, "ARMING_CHECK": 1.0, "SYSID_THISMAV": 1.0,
+    # TECS' height-demand filter time constant (s). Real ArduPlane: 3 s by default. Here 0 =
+    # off (the emulator's own height loop, 0.6/s on the height error, which is faster for
+    # small, often re-sent targets); > 0 = as AP_TECS::_update_height_demand (see demand())
+    "TECS_HDEM_TCONST": 0.0,
 }
 
 
@@ -73,6 +77,7 @@ class ArduPlane:
 
     def __init__(self) -> None:
         self.g = GuidedState()
+        self._hdem: list[float] | None = None  # TECS height demand: last input, rate-limited, filtered
 
     # --- identity ----------------------------------------------------------------------------
     def default_params(self) -> dict[str, float]:
@@ -113,6 +118,7 @@ class ArduPlane:
 
     def on_mode_change(self, v: Vehicle, old: int, new: int) -> None:
         self.g = GuidedState()  # targets reset on every mode change
+        self._hdem = None
         st = v.state()
         if new in (GUIDED, LOITER, AUTO, CIRCLE):
             v.loiter = v.loiter_here(st)
@@ -353,6 +359,34 @@ class ArduPlane:
 
     # --- flying ------------------------------------------------------------------------------
     def demand(self, v: Vehicle, st: FdmState, dt: float) -> Demand:
+        d = self._mode_demand(v, st, dt)
+        tconst = v.params.get("TECS_HDEM_TCONST", 0.0)
+        if tconst > 0.0 and d.alt_amsl_m is not None and d.climb_m_s is None \
+                and d.pitch_rad is None:
+            d.climb_m_s = self._height_demand(v, st, d.alt_amsl_m, tconst, dt)
+        else:
+            self._hdem = None
+        return d
+
+    def _height_demand(self, v: Vehicle, st: FdmState, target_m: float, tconst: float,
+                       dt: float) -> float:
+        """AP_TECS::_update_height_demand: 2-point average of the demanded height, rate
+        limited to TECS_CLMB_MAX / TECS_SINK_MAX, then a first-order lag of ``tconst`` whose
+        rate is fed forward; the emulator's height gain (0.6/s) closes on the lagged demand.
+        Returns the climb-rate demand (the inner TECS clips it to its limits)."""
+        if self._hdem is None:
+            self._hdem = [target_m, st.alt_amsl_m, st.alt_amsl_m]  # starts from where it is
+        prev_in, ltd, lpf = self._hdem
+        hgt = 0.5 * (target_m + prev_in)
+        lim = v.loops.limits
+        ltd += clip(hgt - ltd, -lim.sink_max_m_s * dt, lim.climb_max_m_s * dt)
+        coef = min(dt / (dt + max(tconst, dt)), 1.0)
+        rate_ff = (ltd - lpf) / tconst
+        lpf = ltd * coef + (1.0 - coef) * lpf
+        self._hdem = [target_m, ltd, lpf]
+        return rate_ff + 0.6 * (lpf - st.alt_amsl_m)
+
+    def _mode_demand(self, v: Vehicle, st: FdmState, dt: float) -> Demand:
         cruise = clamp_airspeed(v, v.params["AIRSPEED_CRUISE"])
         mode = v.mode
         if mode == TAKEOFF or (mode == AUTO and v.loiter is None):
