@@ -108,20 +108,25 @@ class _Bus:
 
 
 class _WorldPace:
-    """Samples (wall, simulator time) of the world every ``period_s`` of wall time."""
+    """Samples (wall, simulator time) of the world every ``period_s`` of wall time into arrays
+    allocated (and touched) up front, so the monitor itself adds nothing to the RSS measured
+    after the warm-up; it stops recording when they are full."""
 
-    def __init__(self, world: World, period_s: float = 0.005) -> None:
+    def __init__(self, world: World, wall_s: float, period_s: float = 0.005) -> None:
         self.world = world
         self.period_s = period_s
-        self.wall: list[float] = []
-        self.sim: list[float] = []
+        cap = int(wall_s / period_s) + 1
+        self._wall = np.full(cap, np.nan)
+        self._sim = np.full(cap, np.nan)
+        self.n = 0
         self._stop = threading.Event()
         self._th = threading.Thread(target=self._run, name="soak-pace", daemon=True)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            self.wall.append(time.monotonic())
-            self.sim.append(self.world.t_s)
+        while not self._stop.is_set() and self.n < len(self._wall):
+            self._wall[self.n] = time.monotonic()
+            self._sim[self.n] = self.world.t_s
+            self.n += 1
             time.sleep(self.period_s)
 
     def start(self) -> None:
@@ -131,12 +136,18 @@ class _WorldPace:
         self._stop.set()
         self._th.join(timeout=5)
 
+    @property
+    def full(self) -> bool:
+        return self.n >= len(self._wall)
+
+    def wall_at(self, t_sim: float) -> float:
+        return float(np.interp(t_sim, self._sim[:self.n], self._wall[:self.n]))
+
     def around(self, t_sim: float, before_s: float, after_s: float) -> dict[str, float]:
         """The world's pace in a window of simulator time: the longest wall gap with the sim
         clock standing still (a world stall) and the fastest sim/wall rate over 0.1 s wall
         (a catch-up burst), in that window."""
-        sim = np.asarray(self.sim)
-        wall = np.asarray(self.wall)
+        sim, wall = self._sim[:self.n], self._wall[:self.n]
         i0, i1 = np.searchsorted(sim, [t_sim - before_s, t_sim + after_s])
         i1 = min(max(i1, i0 + 2), len(sim))
         s, w = sim[i0:i1], wall[i0:i1]
@@ -154,6 +165,26 @@ class _WorldPace:
         return {"world_stall_wall_ms": 1e3 * stall, "world_peak_rate_x": float(np.max(rate))}
 
 
+class _GcPauses:
+    """Wall start and length of every cyclic-GC collection of 5 ms or more (they hold the GIL:
+    every thread of the process stops), in a bounded list."""
+
+    def __init__(self, keep: int = 10_000) -> None:
+        self.keep = keep
+        self.pauses: list[tuple[float, float, int]] = []
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._t0 = time.monotonic()
+        elif (d := time.monotonic() - self._t0) >= 0.005 and len(self.pauses) < self.keep:
+            self.pauses.append((self._t0, d, int(info.get("generation", -1))))
+
+    def within(self, w0: float, w1: float) -> float:
+        """The longest pause overlapping the wall window, in ms (0 if none)."""
+        return 1e3 * max((d for t, d, _ in self.pauses if t < w1 and t + d > w0), default=0.0)
+
+
 def _guidance(kind: str, params: Params) -> tuple[Guidance, str]:
     if kind == "nmpc":
         g = Nmpc(params)
@@ -164,23 +195,40 @@ def _guidance(kind: str, params: Params) -> tuple[Guidance, str]:
 
 
 def _missed(lines: list[dict[str, Any]], tick_s: float, speedup: float,
-            pace: _WorldPace) -> list[dict[str, Any]]:
-    """Every gap in the tick log's times (a tick the loop skipped), with who was late."""
+            pace: _WorldPace, gcs: _GcPauses) -> list[dict[str, Any]]:
+    """Every slot of the loop's tick grid with no tick in the log (a tick the loop skipped),
+    with who was late. The grid: the loop ticks at its start time + k tick_s (a late tick
+    still sits in its slot), so the phase is the typical ``t mod tick_s``."""
+    if len(lines) < 2:
+        return []
+    phase = float(np.median([r["t"] % tick_s for r in lines]))
+
+    def slot(t: float) -> int:
+        return math.floor((t - phase) / tick_s + 1e-6)
+
     out = []
     for a, b in itertools.pairwise(lines):
-        gap = b["t"] - a["t"]
-        if gap < 1.5 * tick_s:
+        missed = slot(b["t"]) - slot(a["t"]) - 1
+        if missed <= 0:
             continue
         cost_ms = float(a.get("cost_ms") or 0.0)
-        w = pace.around(a["t"], 0.5, gap + 0.5)
-        # the tick before the gap took this much simulator time; at the nominal pace its wall
-        # cost would have lasted cost * speedup of it
-        elapsed_sim = float(a["elapsed_s"])
-        who = ("companion (tick cost)" if cost_ms * 1e-3 * speedup >= tick_s
-               else "world (stall, then catch-up)" if w["world_peak_rate_x"] > 1.5 * speedup
-               else "companion (woke late)")
-        out.append({"t_s": a["t"], "gap_s": round(gap, 3), "missed": round(gap / tick_s) - 1,
-                    "tick_cost_ms": cost_ms, "tick_elapsed_sim_s": elapsed_sim,
+        w = pace.around(a["t"], 0.5, b["t"] - a["t"] + 0.5)
+        w0, w1 = pace.wall_at(a["t"]), pace.wall_at(b["t"])
+        gc_ms = gcs.within(w0, w1)
+        busy = cost_ms * 1e-3 * speedup >= 0.5 * tick_s  # the tick took half a period or more
+        if gc_ms >= 10.0:
+            who = "GC pause (every thread stops)"
+        elif busy and w["world_stall_wall_ms"] >= 20.0:
+            who = "process stalled (world and companion at once: the shared box)"
+        elif busy:
+            who = "companion (tick cost)"
+        elif w["world_peak_rate_x"] > 1.5 * speedup:
+            who = "world (stall, then catch-up)"
+        else:
+            who = "companion (woke late)"
+        out.append({"t_s": a["t"], "next_t_s": b["t"], "missed": missed,
+                    "tick_cost_ms": cost_ms, "tick_elapsed_sim_s": float(a["elapsed_s"]),
+                    "solve_ms": a.get("solve_ms"), "gc_ms": round(gc_ms, 1),
                     **{k: round(v, 1) for k, v in w.items()}, "who": who})
     return out
 
@@ -206,7 +254,9 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
         link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{sv.udp_port}"), clock=clock,
                            origin=origin, on_time=clock.set, use_telemetry_time=True,
                            timeout_s=params.companion.mavlink_timeout_s)
-        pace = _WorldPace(w)
+        pace = _WorldPace(w, wall_s=120.0 + 1.5 * sim_s / speedup)
+        gcs = _GcPauses()
+        gc.callbacks.append(gcs)
         with link:
             link.start()
             w.start()
@@ -256,6 +306,7 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
             for th in threads:
                 th.join(timeout=5)
             pace.stop()
+            gc.callbacks.remove(gcs)
             w.stop()
             costs = list(comp.counters.tick_cost_s)
             ticks = comp.counters.ticks
@@ -282,7 +333,7 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
     p99 = float(np.percentile(costs, 99)) * 1e3 if costs else math.nan
     cmax = max(costs) * 1e3 if costs else math.nan
     growth = 100.0 * (rss1 - rss0) / rss0
-    gaps = _missed(lines, params.companion.tick_s, speedup, pace)
+    gaps = _missed(lines, params.companion.tick_s, speedup, pace, gcs)
     who: dict[str, int] = {}
     for g in gaps:
         who[g["who"]] = who.get(g["who"], 0) + g["missed"]
@@ -305,12 +356,16 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
             ["deadline misses (cost > 0.5 s)", misses, ""],
             ["loop overruns / missed ticks (sim clock)", f"{c.overruns} / {c.missed_ticks}",
              ""],
-            ["missed ticks by cause", json.dumps(who) if who else "none", ""],
+            ["missed ticks by cause (from the tick log's grid)", json.dumps(who) if who else
+             "none", ""],
+            ["GC pauses >= 5 ms / longest", f"{len(gcs.pauses)} / "
+             f"{max((d for _, d, _ in gcs.pauses), default=0.0) * 1e3:.1f}", "ms"],
             ["states (ticks)", json.dumps(states), ""],
             ["guidance (commanded ticks)", json.dumps(laws), ""],
             ["commands sent / refused", f"{c.commands} / {c.refused}", ""],
         ],
         "missed_detail": gaps,
+        "pace_monitor_full": pace.full,
         "rss_samples": samples[:: max(1, len(samples) // 50)],
         "tick0_after_warmup": tick0,
         "guidance": guidance,
