@@ -148,3 +148,18 @@ def test_build_on_dask_equals_local(real_table, tmp_path):
     assert rc == 0
     with OrbitTable.load(out) as a, OrbitTable.load(real_table) as b:
         assert a.header["data_sha256"] == b.header["data_sha256"]
+
+
+def test_kernel_options_reach_the_header(real_table, tmp_path):
+    from gcs_bridge.tables_gp import KERNEL_CENTRE, KERNEL_HEIGHT
+
+    with OrbitTable.load(real_table) as t:
+        assert (t.header["gp"]["kernel_height"], t.header["gp"]["kernel_centre"]) == (
+            KERNEL_HEIGHT, KERNEL_CENTRE)
+    out = tmp_path / "rbf.tbl"
+    assert gcs_main(["tables", "build", "--out", str(out), "--area", "400,250,440,290",
+                     "--workers", "1", "--no-progress", "--kernel-height", "rbf",
+                     "--kernel-centre", "matern25"]) == 0
+    with OrbitTable.load(out) as t:
+        assert (t.header["gp"]["kernel_height"], t.header["gp"]["kernel_centre"]) == (
+            "rbf", "matern25")

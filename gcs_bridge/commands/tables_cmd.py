@@ -57,6 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "3 only where the optimum lands on a bound)")
     b.add_argument("--hyper-subset", type=_positive_int, default=300,
                    help="training nodes per GP used to fit the hyper-parameters (default 300)")
+    from gcs_bridge.tables_gp import KERNEL_CENTRE, KERNEL_HEIGHT, KERNELS
+
+    b.add_argument("--kernel-height", choices=KERNELS, default=KERNEL_HEIGHT,
+                   help=f"GP kernel for the orbit height (default {KERNEL_HEIGHT}; docs/tables.md)")
+    b.add_argument("--kernel-centre", choices=KERNELS, default=KERNEL_CENTRE,
+                   help=f"GP kernel for the centre offset (default {KERNEL_CENTRE})")
     b.add_argument("--no-progress", action="store_true", help="no progress bars")
     b.add_argument("--json", action="store_true", help="print the build report as JSON")
     c = sub.add_parser("check", help="fidelity of a table against exact orbits on held-out positions",
@@ -114,7 +120,8 @@ def _build(args: argparse.Namespace) -> int:
               f"bounds {umap.bounds}); map hash {umap.map_hash}", file=sys.stderr)
     rep = build_table(umap, params, out, area=args.area, workers=args.workers, dask=args.dask,
                       progress=not args.no_progress, restarts=args.restarts,
-                      hyper_subset=args.hyper_subset)
+                      hyper_subset=args.hyper_subset, kernel_height=args.kernel_height,
+                      kernel_centre=args.kernel_centre)
     if args.json:
         print(json.dumps(rep.as_dict(), indent=2))
     else:
