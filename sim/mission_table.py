@@ -2,7 +2,7 @@
 
 Cached as ``build/tables/<map>-<map hash[:12]>-<params hash[:12]>.tbl``; a cached file is
 reused only if it loads cleanly (version, checksum) with the expected map and parameter
-hashes; otherwise it is rebuilt with ``relay-gcs tables build`` into a temporary file that
+hashes and was fitted with the builder's current default GP kernels; otherwise it is rebuilt with ``relay-gcs tables build`` into a temporary file that
 replaces the cache atomically, so an interrupted build never leaves a half table behind.
 """
 
@@ -37,13 +37,22 @@ def table_ok(path: Path, params_path: Path) -> str | None:
     """None if ``path`` is a good table for the default map and these params, else why not."""
     from companion.orbit_table import OrbitTable, TableError, table_params_hash
     from companion.params import load_params
+    from gcs_bridge.tables_gp import KERNEL_CENTRE, KERNEL_HEIGHT
     from gcs_bridge.urban import load_default_map
 
     if not path.is_file():
         return f"{path} does not exist"
     try:
         with OrbitTable.load(path, expected_map_hash=load_default_map().map_hash,
-                             expected_params_hash=table_params_hash(load_params(params_path))):
+                             expected_params_hash=table_params_hash(load_params(params_path))
+                             ) as t:
+            gp = t.header.get("gp", {})
+            # same map and params, but fitted by an older builder (e.g. the squared-
+            # exponential kernel before the Matern default): rebuild, do not fly it
+            built = (gp.get("kernel_height", "rbf"), gp.get("kernel_centre", "rbf"))
+            if built != (KERNEL_HEIGHT, KERNEL_CENTRE):
+                return (f"{path} was fitted with kernels {built[0]}/{built[1]}, the builder's "
+                        f"default is now {KERNEL_HEIGHT}/{KERNEL_CENTRE}")
             return None
     except TableError as exc:
         return str(exc)

@@ -171,6 +171,33 @@ def test_table_ok_names_what_is_wrong(tmp_path: Path, root: Path) -> None:
     assert table_ok(bad, params) is not None
 
 
+def test_table_ok_refuses_a_table_fitted_with_an_older_kernel(tmp_path: Path, root: Path) -> None:
+    """Same map and params hashes, but fitted by the builder's previous default: rebuild."""
+    from companion.orbit_table import GridSpec, table_params_hash, write_table
+    from companion.params import load_params
+    from gcs_bridge.tables_gp import KERNEL_CENTRE, KERNEL_HEIGHT
+    from gcs_bridge.urban import load_default_map
+    from sim.mission_table import table_ok
+
+    params = root / "params" / "default.toml"
+    grid = GridSpec(0.0, 0.0, 10.0, 3, 3)
+
+    def write(path: Path, gp: dict[str, str]) -> Path:
+        return write_table(path, grid=grid, centre_offset_m=np.zeros((3, 3, 2)),
+                           height_m=np.full((3, 3), 60.0), height_std_m=np.zeros((3, 3)),
+                           valid=np.ones((3, 3), dtype=bool),
+                           map_hash=load_default_map().map_hash,
+                           params_hash=table_params_hash(load_params(params)),
+                           height_inflate_std=0.0, gp=gp)
+
+    old = write(tmp_path / "old.tbl", {"kernel_height": "rbf", "kernel_centre": "rbf"})
+    assert "rbf/rbf" in (table_ok(old, params) or "")
+    assert table_ok(write(tmp_path / "untagged.tbl", {}), params) is not None
+    new = write(tmp_path / "new.tbl", {"kernel_height": KERNEL_HEIGHT,
+                                       "kernel_centre": KERNEL_CENTRE})
+    assert table_ok(new, params) is None
+
+
 def test_initial_layout_rejects_a_route_outside_the_table(root: Path) -> None:
     from companion.datatypes import OrbitLookup
     from companion.params import load_default_params
