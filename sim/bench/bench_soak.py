@@ -143,15 +143,17 @@ class _WorldPace:
     def wall_at(self, t_sim: float) -> float:
         return float(np.interp(t_sim, self._sim[:self.n], self._wall[:self.n]))
 
-    def around(self, t_sim: float, before_s: float, after_s: float) -> dict[str, float]:
-        """The world's pace in a window of simulator time: the longest wall gap with the sim
-        clock standing still (a world stall) and the fastest sim/wall rate over 0.1 s wall
-        (a catch-up burst), in that window."""
+    def around(self, t0_sim: float, t1_sim: float, margin_wall_s: float = 0.25,
+               rate_wall_s: float = 0.05) -> dict[str, float]:
+        """The world's pace from ``margin_wall_s`` of wall time before simulator time
+        ``t0_sim`` to as much after ``t1_sim``: the longest wall gap with the sim clock
+        standing still (a world stall) and the fastest sim/wall rate over ``rate_wall_s``
+        (a catch-up burst)."""
         sim, wall = self._sim[:self.n], self._wall[:self.n]
-        i0, i1 = np.searchsorted(sim, [t_sim - before_s, t_sim + after_s])
-        i1 = min(max(i1, i0 + 2), len(sim))
+        w0, w1 = self.wall_at(t0_sim) - margin_wall_s, self.wall_at(t1_sim) + margin_wall_s
+        i0, i1 = np.searchsorted(wall, [w0, w1])
         s, w = sim[i0:i1], wall[i0:i1]
-        if len(s) < 2:
+        if len(s) < 3:
             return {"world_stall_wall_ms": math.nan, "world_peak_rate_x": math.nan}
         still = np.diff(s) <= 0
         stall = 0.0
@@ -159,7 +161,7 @@ class _WorldPace:
         for dw, st in zip(np.diff(w), still, strict=True):
             run = run + dw if st else 0.0
             stall = max(stall, run)
-        j = np.searchsorted(w, w + 0.1)
+        j = np.searchsorted(w, w + rate_wall_s)
         ok = j < len(w)
         rate = (s[j[ok]] - s[ok]) / np.maximum(w[j[ok]] - w[ok], 1e-9) if ok.any() else [0.0]
         return {"world_stall_wall_ms": 1e3 * stall, "world_peak_rate_x": float(np.max(rate))}
@@ -212,7 +214,7 @@ def _missed(lines: list[dict[str, Any]], tick_s: float, speedup: float,
         if missed <= 0:
             continue
         cost_ms = float(a.get("cost_ms") or 0.0)
-        w = pace.around(a["t"], 0.5, b["t"] - a["t"] + 0.5)
+        w = pace.around(a["t"], b["t"])
         w0, w1 = pace.wall_at(a["t"]), pace.wall_at(b["t"])
         gc_ms = gcs.within(w0, w1)
         busy = cost_ms * 1e-3 * speedup >= 0.5 * tick_s  # the tick took half a period or more
@@ -351,7 +353,7 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
             ["RSS after warm-up / at end", f"{rss0:.1f} / {rss1:.1f}", "MB"],
             ["RSS growth", round(growth, 2), "%"],
             ["tick cost p50 / p99 / max (wall)", f"{p50:.2f} / {p99:.2f} / {cmax:.1f}", "ms"],
-            ["NMPC solve p50 / p99 (wall, in the tick)", solve_txt, "ms"],
+            [f"{guidance.upper()} step p50 / p99 (wall, in the tick)", solve_txt, "ms"],
             ["orbit error p50 / p90 (engaged ticks, moving convoy)", err_txt, "m"],
             ["deadline misses (cost > 0.5 s)", misses, ""],
             ["loop overruns / missed ticks (sim clock)", f"{c.overruns} / {c.missed_ticks}",
