@@ -67,7 +67,7 @@ def test_roll_override_speed_and_reachable_altitude(params):
     assert pitch == pytest.approx(0.0) and yaw == pytest.approx(0.0)  # q's yaw goes to rudder
     (alt,) = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)
     assert alt[2] == mav.MAV_FRAME_GLOBAL and alt[5] == 0.0  # AMSL, no rate (issue 33846)
-    assert alt[9] == pytest.approx(ORIGIN.alt_m + 80.0 + 2.0 * params.companion.tick_s)
+    assert alt[9] == pytest.approx(ORIGIN.alt_m + 80.0 + 2.0 * ad.altitude_lead_s)
 
 
 def test_speed_not_resent_unless_changed_or_refresh_due(params):
@@ -95,7 +95,7 @@ def test_envelope_clamps_everything_sent(params):
     roll = quaternion_to_euler(port.of("attitude")[0][2])[0]
     assert roll == pytest.approx(-math.radians(env.bank_max_deg))
     alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
-    assert alt - 80.0 == pytest.approx(env.climb_max_m_s * params.companion.tick_s)
+    assert alt - 80.0 == pytest.approx(env.climb_max_m_s * ad.altitude_lead_s)
     port.calls.clear()
     ad.engage(state(bank_rad=lim), 11.0)  # banked the other way when (re-)engaged
     ad.command(GuidanceCommand(1.0, -5.0, 0.0, -40.0), state(bank_rad=lim), 11.0)
@@ -103,7 +103,7 @@ def test_envelope_clamps_everything_sent(params):
     assert quaternion_to_euler(port.of("attitude")[0][2])[0] == pytest.approx(
         math.radians(env.bank_max_deg))
     alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
-    assert alt - 80.0 == pytest.approx(-env.sink_max_m_s * params.companion.tick_s)
+    assert alt - 80.0 == pytest.approx(-env.sink_max_m_s * ad.altitude_lead_s)
     assert ad.envelope.clamp_counts["airspeed"] == 2
 
 
@@ -215,7 +215,7 @@ def test_climb_comes_from_the_plans_horizon(params):
     plan = tuple((10.0 + 0.5 * k, 0.0, 0.0, 80.0 - 1.0 * k) for k in range(7))  # -2 m/s
     ad.command(GuidanceCommand(20.0, 0.0, 0.0, 0.0), state(), 10.0, plan)
     alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
-    assert alt - 80.0 == pytest.approx(-2.0 * params.companion.tick_s)
+    assert alt - 80.0 == pytest.approx(-2.0 * ad.altitude_lead_s)
 
 
 # --- the bank slew after (re-)engagement -------------------------------------------------------
@@ -343,3 +343,18 @@ def test_the_slew_rate_comes_from_the_params(params):
     for rate, tick in ((0.0, 0.5), (-1.0, 0.5), (math.nan, 0.5), (1.0, 0.0)):
         with pytest.raises(ValueError, match="bank slew rate"):
             BankSlew(rate, tick)
+
+
+def test_altitude_target_leads_by_the_configured_time(params):
+    """TECS climbs at about lead / TECS_HDEM_TCONST of the asked rate: a one-tick lead got
+    0.13-0.29 of it in SITL (docs/results.md), hence the 1.5 s default."""
+    for lead in (0.5, 1.5, 3.0):
+        port = RecordingPort()
+        ad = ArduPlaneAdapter(port, params, ORIGIN, altitude_lead_s=lead)
+        ad.command(GuidanceCommand(20.0, 0.0, 0.0, 2.0), state(), 10.0)
+        alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
+        assert alt - ORIGIN.alt_m - 80.0 == pytest.approx(2.0 * lead)
+    assert ArduPlaneAdapter(RecordingPort(), params, ORIGIN).altitude_lead_s == 1.5
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="altitude lead"):
+            ArduPlaneAdapter(RecordingPort(), params, ORIGIN, altitude_lead_s=bad)

@@ -143,7 +143,9 @@ def test_change_altitude(air: Link) -> None:
     assert air.int_(cmd, z=h0 + 30.0) == A
     air.pump(4.0)
     climb = (air.rel_alt_m() - h0) / 4.0
-    assert climb > 3.0  # at the TECS climb limit (TECS_CLMB_MAX 5), minus the entry
+    # TECS_HDEM_TCONST (3 s, ArduPlane's default) lags the demand, the climb builds up
+    # towards TECS_CLMB_MAX (5 m/s): about 2.2 m/s on average over the first 4 s
+    assert 1.5 < climb < 5.0
     air.pump(12.0)
     assert abs(air.rel_alt_m() - (h0 + 30.0)) < 2.5
     air.set_mode(LOITER)

@@ -31,7 +31,9 @@ def test_characterise_time_constants_near_the_nmpc_model() -> None:
     # turn rate and climb follow with time constants near the paper's 1/3 s
     assert 0.15 < st["turn_rate"]["tau_s"] < 0.6
     assert 0.8 < st["turn_rate"]["gain"] <= 1.05  # JSBSim turns at ~0.9 g tan(phi)/v
-    assert 0.15 < st["climb"]["tau_s"] < 0.8
+    # the climb is ArduPlane's TECS with its height-demand filter (TECS_HDEM_TCONST 3 s):
+    # seconds, not the paper's 1/3 s; the ArduPlane adapter leads its altitude target for it
+    assert 1.5 < st["climb"]["tau_s"] < 4.0
     assert st["climb"]["settled"] == pytest.approx(5.0, abs=0.6)  # TECS_CLMB_MAX
     assert 0.1 < st["roll"]["tau_s"] < 0.4
     # speed is limited by thrust and the speed-demand slew (3 m/s^2): slower, documented

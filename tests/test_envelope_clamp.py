@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused, Px4Adapter
+from companion.adapters.ardupilot import ALTITUDE_LEAD_S
 from companion.adapters.base import quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, VehicleState
@@ -180,9 +181,10 @@ def test_ardupilot_bank_on_the_wire(ap_wire, params: Params, value, turn):
 @pytest.mark.parametrize("value", ABSURD)
 @pytest.mark.parametrize("climb", ["altitude", "pitch"])
 def test_ardupilot_climb_and_sink_on_the_wire(ap_wire, params: Params, value, climb):
-    env, tick = params.envelope, params.companion.tick_s
+    env = params.envelope
     ap_wire.clear()
     ad = ArduPlaneAdapter(ap_wire.link, params, ORIGIN, climb=climb)
+    lead = ad.altitude_lead_s
     ok = _send(ad, _cmd(climb_rate_m_s=value), _state(z=100.0), 10.0)
     alts = [c for c in ap_wire.captured("COMMAND_INT")
             if c.command == mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE]
@@ -194,8 +196,8 @@ def test_ardupilot_climb_and_sink_on_the_wire(ap_wire, params: Params, value, cl
     if climb == "altitude":
         (a,) = alts
         dz = a.z - ORIGIN.alt_m - 100.0
-        assert dz == pytest.approx(env.climb_max_m_s * tick if value > 0
-                                   else -env.sink_max_m_s * tick, abs=1e-3)
+        assert dz == pytest.approx(env.climb_max_m_s * lead if value > 0
+                                   else -env.sink_max_m_s * lead, abs=1e-3)
     else:
         pitch = quaternion_to_euler(tuple(att[-1].q))[1]
         up = math.asin(env.climb_max_m_s / 20.0)
@@ -282,14 +284,14 @@ class CheckingPort:
             struct.pack("<f", v)  # raises OverflowError when it does not fit
 
     def command_int(self, command, frame, p1=0.0, p2=0.0, p3=0.0, p4=0.0, x=0, y=0, z=0.0):
-        env, tick = self.p.envelope, self.p.companion.tick_s
+        env, lead = self.p.envelope, ALTITUDE_LEAD_S
         self._f32(p1, p2, p3, p4, z)
         assert -2**31 <= x < 2**31 and -2**31 <= y < 2**31
         if command == mav.MAV_CMD_GUIDED_CHANGE_SPEED:
             assert env.airspeed_min_m_s <= p2 <= env.airspeed_max_m_s
         elif command == mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE:
             dz = z - ORIGIN.alt_m - self.z[0]
-            assert -env.sink_max_m_s * tick - 1e-3 <= dz <= env.climb_max_m_s * tick + 1e-3
+            assert -env.sink_max_m_s * lead - 1e-3 <= dz <= env.climb_max_m_s * lead + 1e-3
         elif command == mav.MAV_CMD_GUIDED_CHANGE_HEADING:
             assert 0.0 <= p2 < 360.0
             assert 0.0 <= p3 <= G * math.tan(math.radians(env.bank_max_deg)) + EPS

@@ -66,6 +66,13 @@ TURNS = ("roll", "heading")
 CLIMBS = ("altitude", "pitch")
 
 
+# how far ahead (s of the commanded climb) the GUIDED_CHANGE_ALTITUDE target sits: ArduPlane's
+# TECS filters the height demand (TECS_HDEM_TCONST, 3 s by default) and climbs at about
+# lead / TECS_HDEM_TCONST of the asked rate; one tick (0.5 s) got 0.13-0.29 of it in SITL,
+# 1.5 s was the best compromise measured (docs/results.md, SITL)
+ALTITUDE_LEAD_S = 1.5
+
+
 class ArduPlaneAdapter:
     name = "ardupilot"
     control_mode = "GUIDED"
@@ -81,6 +88,7 @@ class ArduPlaneAdapter:
         refresh_s: float = 2.0,
         lookahead_s: float = 1.0,
         pitch_trim_rad: float = 0.03,
+        altitude_lead_s: float = ALTITUDE_LEAD_S,
     ) -> None:
         if turn not in TURNS:
             raise ValueError(f"ArduPlane turn method {turn!r} must be one of {TURNS}")
@@ -94,6 +102,11 @@ class ArduPlaneAdapter:
         self.refresh_s = refresh_s
         self.lookahead_s = lookahead_s
         self.pitch_trim_rad = pitch_trim_rad
+        if not (math.isfinite(altitude_lead_s) and altitude_lead_s > 0):
+            raise ValueError(f"altitude lead {altitude_lead_s!r} s must be finite and > 0")
+        # the altitude target sits climb x lead ahead: TECS climbs at about lead /
+        # TECS_HDEM_TCONST of the asked rate (3 s by default; docs/results.md, SITL)
+        self.altitude_lead_s = altitude_lead_s
         self.envelope = Envelope(params.envelope)
         self.loop = TurnRateLoop()
         self.slew = BankSlew(math.radians(params.companion.engage_bank_rate_deg_s),
@@ -170,7 +183,7 @@ class ArduPlaneAdapter:
                 self._override = (0.0, pitch)
                 out.append(self._send_override(now_s, clamped))
         if self.climb == "altitude":
-            target_z = state.z_m + climb * self.params.companion.tick_s
+            target_z = state.z_m + climb * self.altitude_lead_s
             alt_amsl = self.origin.alt_m + target_z
             self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, mav.MAV_FRAME_GLOBAL,
                                   0.0, 0.0, 0.0, 0.0, 0, 0, alt_amsl)

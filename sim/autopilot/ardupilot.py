@@ -41,10 +41,10 @@ DEFAULT_PARAMS = {
     "ROLL_LIMIT_DEG": 45.0, "PTCH_LIM_MAX_DEG": 20.0, "PTCH_LIM_MIN_DEG": -25.0,
     "TECS_CLMB_MAX": 5.0, "TECS_SINK_MAX": 5.0, "TKOFF_ALT": 50.0, "WP_LOITER_RAD": 60.0,
     "RTL_ALTITUDE": 100.0, "NAVL1_PERIOD": 17.0, "NAVL1_DAMPING": 0.75, "FS_GCS_ENABL": 0.0, "ARMING_CHECK": 1.0, "SYSID_THISMAV": 1.0,
-    # TECS' height-demand filter time constant (s). Real ArduPlane: 3 s by default. Here 0 =
-    # off (the emulator's own height loop, 0.6/s on the height error, which is faster for
-    # small, often re-sent targets); > 0 = as AP_TECS::_update_height_demand (see demand())
-    "TECS_HDEM_TCONST": 0.0,
+    # TECS' height-demand filter time constant (s), as AP_TECS::_update_height_demand (see
+    # demand()); real ArduPlane's default, 3 s. 0 = off (the emulator's own height loop only,
+    # 0.6/s on the height error: faster than ArduPlane for small, often re-sent targets)
+    "TECS_HDEM_TCONST": 3.0,
 }
 
 
