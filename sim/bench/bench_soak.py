@@ -28,6 +28,7 @@ import itertools
 import json
 import math
 import resource
+import shutil
 import statistics
 import tempfile
 import threading
@@ -314,6 +315,7 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
             ticks = comp.counters.ticks
             c = comp.counters
     lines = [json.loads(x) for x in log_path.read_text().splitlines()]
+    shutil.rmtree(tmp, ignore_errors=True)  # the table and the tick log (read above)
     numbers = [r["tick"] for r in lines]
     complete = numbers == list(range(1, len(numbers) + 1)) and len(numbers) == ticks
     sim_done = samples[-1][0] if samples else 0.0
