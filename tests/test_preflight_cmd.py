@@ -7,29 +7,15 @@ are in test_preflight_emulator.py."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from companion.cli import main
-from companion.zenoh_session import ZenohOptions, open_session
 from tests.conftest import ROOT
 from tests.deploy_support import MAP_HASH, StandInAutopilot, free_port, make_table
 
 DEFAULT_PARAMS = ROOT / "params" / "default.toml"
-
-
-@pytest.fixture(scope="module")
-def zenoh_peer() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(ZenohOptions(mode="peer", listen=(ep,))):
-        yield ep
-
-
-@pytest.fixture(scope="module")
-def good_table(tmp_path_factory, params) -> Path:
-    return make_table(tmp_path_factory.mktemp("tbl") / "orbit.table", params)
 
 
 def preflight(capsys, *, table: Path, mavlink: str, connect: str | None, extra: tuple[str, ...] = (),

@@ -7,14 +7,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 import pytest
 
-from companion.zenoh_session import ZenohOptions, open_session
 from sim.autopilot.core import VehicleConfig
 from sim.world import World
-from tests.deploy_support import free_port, make_table
+from tests.deploy_support import free_port
 from tests.test_preflight_cmd import ALL_PASS, preflight
 
 # The emulator's ArduPlane defaults are real ArduPlane's (ROLL_LIMIT_DEG 45); the default
@@ -30,18 +28,6 @@ def emulator(personality: str = "ardupilot", **params: float) -> Iterator[str]:
         w.start()
         yield f"udpout:127.0.0.1:{w.vehicles[0].udp_port}"
         assert w.error is None, w.error
-
-
-@pytest.fixture(scope="module")
-def zenoh_peer() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(ZenohOptions(mode="peer", listen=(ep,))):
-        yield ep
-
-
-@pytest.fixture(scope="module")
-def good_table(tmp_path_factory, params) -> Path:
-    return make_table(tmp_path_factory.mktemp("tbl") / "orbit.table", params)
 
 
 @pytest.fixture(scope="module")

@@ -17,10 +17,9 @@ import pytest
 from companion.cli import main
 from companion.preflight import FAIL, PASS, check_autopilot
 from companion.signing import SigningConfig, enable_signing
-from companion.zenoh_session import ZenohOptions, open_session
 from sim.autopilot.core import VehicleConfig
 from sim.world import World
-from tests.deploy_support import StandInAutopilot, free_port, make_table
+from tests.deploy_support import StandInAutopilot
 from tests.test_preflight_cmd import ALL_PASS, preflight
 
 KEY = bytes(range(32))
@@ -50,18 +49,6 @@ def signed_emulator() -> Iterator[str]:
         w.start()
         yield f"udpout:127.0.0.1:{w.vehicles[0].udp_port}"
         assert w.error is None, w.error
-
-
-@pytest.fixture(scope="module")
-def zenoh_peer() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(ZenohOptions(mode="peer", listen=(ep,))):
-        yield ep
-
-
-@pytest.fixture(scope="module")
-def good_table(tmp_path_factory, params) -> Path:
-    return make_table(tmp_path_factory.mktemp("tbl") / "orbit.table", params)
 
 
 def _autopilot_line(out: str) -> str:
