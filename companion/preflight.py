@@ -1,7 +1,8 @@
 """Preflight checks for the companion board (``relay-companion preflight``).
 
-Each check returns a :class:`Check` with a plain verdict (PASS / FAIL / SKIP) and the reason
-in words; the board is fit to fly only if every check passes. In order:
+Each check returns a :class:`Check` with a plain verdict (PASS / WARN / FAIL / SKIP) and the
+reason in words; the board is fit to fly only if every check passes (WARN: passes, with something
+the operator should know; each PX4 parameter gets its own verdict line). In order:
 
 1. params     the parameter file is valid;
 2. table      the orbit table loads (checksums, version) and matches the params and map hashes;
@@ -32,7 +33,7 @@ from companion.clock import MonotonicClock
 from companion.datatypes import OrbitLookup, VehicleState
 from companion.params import Params, ParamsError, load_params
 
-PASS, FAIL, SKIP = "PASS", "FAIL", "SKIP"
+PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,10 +43,12 @@ class Check:
     detail: str
     problems: tuple[str, ...] = ()
     data: dict[str, Any] = field(default_factory=dict)
+    items: tuple[tuple[str, str], ...] = ()  # (verdict, line): one per sub-check (PX4 parameters)
 
     @property
     def ok(self) -> bool:
-        return self.verdict == PASS
+        """Fit to fly: passed, or passed with warnings (WARN never grounds the board)."""
+        return self.verdict in (PASS, WARN)
 
 
 def _fail(name: str, detail: str, *problems: str, **data: Any) -> Check:
@@ -239,10 +242,119 @@ ARDUPILOT_RULES = (
         lambda p: p.envelope.bank_max_deg, lambda p: 75.0,
         "at or above envelope.bank_max_deg, or the autopilot clips the turns the NMPC plans"), "deg"),
 )
+# --- PX4 parameters: one verdict each (names, units and stock defaults from PX4's parameter
+# reference, 1.14-1.15: COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0, FW_AIRSPD_MIN 10 / MAX 20 /
+# STALL 7 m/s, FW_R_LIM 50 deg, FW_P_LIM_MAX 30 deg)
+PX4_STREAM_HZ = 10.0  # the PX4 adapter's setpoint stream (companion.adapters.px4.DEFAULT_STREAM_HZ)
+OF_LOSS_MAX_S = 2.0  # a dead companion must be noticed this fast
+# COM_OBL_RC_ACT (PX4 1.14+): what PX4 does when the setpoints stop for COM_OF_LOSS_T
+OBL_ACTIONS = {0: "Position mode", 1: "Altitude mode", 2: "Stabilized", 3: "Return mode",
+               4: "Land mode", 5: "Hold mode", 6: "Terminate", 7: "Disarm"}
+OBL_SAFE = (3, 5)
+F32_TOL = 1e-4  # PARAM_VALUE is a float32: 12.3 set on PX4 arrives as 12.30000019
+OBL_FIX = "set COM_OBL_RC_ACT = 5 (Hold: loiter where it is) or 3 (Return)"
+
+
+@dataclass(frozen=True, slots=True)
+class Px4Rule:
+    name: str
+    unit: str
+    check: Callable[[float, Params], tuple[str, str]]  # (PASS/WARN/FAIL, why, with the fix)
+
+
+def _px4_of_loss(v: float, p: Params) -> tuple[str, str]:
+    lo = 2.0 / PX4_STREAM_HZ
+    if v <= lo + 1e-6:  # (PARAM_VALUE is a float32: 0.2 arrives as 0.200000003)
+        return FAIL, (f"not longer than two setpoint periods ({lo:g} s at the adapter's "
+                      f"{PX4_STREAM_HZ:g} Hz): one late setpoint drops OFFBOARD; set "
+                      "COM_OF_LOSS_T = 1")
+    if v > OF_LOSS_MAX_S:
+        return FAIL, (f"a dead companion's last setpoint is flown for {v:g} s before PX4 fails "
+                      f"safe (at most {OF_LOSS_MAX_S:g} s); set COM_OF_LOSS_T = 1")
+    return PASS, f"longer than two setpoint periods ({lo:g} s), at most {OF_LOSS_MAX_S:g} s"
+
+
+def _px4_obl_action(v: float, p: Params) -> tuple[str, str]:
+    k = int(v) if float(v).is_integer() else -1
+    name = OBL_ACTIONS.get(k)
+    if name is None:
+        return FAIL, f"is not an offboard-loss action PX4 knows (0-7); {OBL_FIX}"
+    if k in OBL_SAFE:
+        return PASS, f"{name}: the plane fails safe on its own when the companion stops"
+    if k in (0, 1, 2):
+        return WARN, (f"{name}: a manual mode, the plane flies on the RC sticks after an "
+                      f"offboard loss (blind if nobody holds them); {OBL_FIX}")
+    if k == 4:
+        return WARN, (f"{name}: a fixed-wing lands wherever it is (over the city); {OBL_FIX}")
+    return FAIL, f"{name}: ends the flight in the air; {OBL_FIX}"
+
+
+def _px4_airspd_min(v: float, p: Params) -> tuple[str, str]:
+    lo = p.envelope.airspeed_min_m_s
+    if v > lo + F32_TOL:
+        return FAIL, (f"above envelope.airspeed_min_m_s {lo:g} m/s: PX4 holds and hands back no "
+                      f"slower than it; set FW_AIRSPD_MIN <= {lo:g} (or raise the envelope's)")
+    return PASS, f"at or below envelope.airspeed_min_m_s {lo:g} m/s"
+
+
+def _px4_airspd_max(v: float, p: Params) -> tuple[str, str]:
+    hi = p.envelope.airspeed_max_m_s
+    if v < hi - F32_TOL:
+        return FAIL, (f"below envelope.airspeed_max_m_s {hi:g} m/s: PX4 clips the speeds the NMPC "
+                      f"plans; set FW_AIRSPD_MAX >= {hi:g} (or lower the envelope's)")
+    return PASS, f"at or above envelope.airspeed_max_m_s {hi:g} m/s"
+
+
+def _px4_airspd_stall(v: float, p: Params) -> tuple[str, str]:
+    env = p.envelope
+    n = 1.0 / math.cos(math.radians(env.bank_max_deg))
+    v_turn = v * math.sqrt(n)
+    if v <= 0.0:
+        return FAIL, "must be > 0: set FW_AIRSPD_STALL to the airframe's stall speed"
+    if v_turn > env.airspeed_min_m_s + F32_TOL:
+        return FAIL, (f"x sqrt(load factor {n:.2f} at bank_max {env.bank_max_deg:g} deg) = "
+                      f"{v_turn:.1f} m/s is above envelope.airspeed_min_m_s "
+                      f"{env.airspeed_min_m_s:g} m/s: the steepest allowed turn at the slowest "
+                      f"allowed speed stalls; raise airspeed_min_m_s to >= {v_turn:.1f} or lower "
+                      "bank_max_deg (or correct FW_AIRSPD_STALL if the airframe stalls slower)")
+    return PASS, (f"x sqrt(load factor {n:.2f} at bank_max {env.bank_max_deg:g} deg) = "
+                  f"{v_turn:.1f} m/s <= envelope.airspeed_min_m_s {env.airspeed_min_m_s:g} m/s: "
+                  "no stall in the steepest allowed turn")
+
+
+def _px4_roll_lim(v: float, p: Params) -> tuple[str, str]:
+    b = p.envelope.bank_max_deg
+    if v < b - F32_TOL:
+        return WARN, (f"below envelope.bank_max_deg {b:g} deg: the attitude method's setpoints "
+                      "bypass it, but --px4-method position and Hold turn no steeper; set "
+                      f"FW_R_LIM >= {b:g}")
+    return PASS, f"at or above envelope.bank_max_deg {b:g} deg"
+
+
+def _px4_pitch_lim(v: float, p: Params) -> tuple[str, str]:
+    env = p.envelope
+    ratio = env.climb_max_m_s / env.airspeed_min_m_s
+    if ratio >= 1.0:
+        return FAIL, (f"envelope.climb_max_m_s {env.climb_max_m_s:g} m/s is not below "
+                      f"airspeed_min_m_s {env.airspeed_min_m_s:g} m/s: fix the envelope")
+    need = math.degrees(math.asin(ratio))
+    if v < need - F32_TOL:
+        return FAIL, (f"below asin(climb_max {env.climb_max_m_s:g} / airspeed_min "
+                      f"{env.airspeed_min_m_s:g}) = {need:.1f} deg, the pitch the envelope's "
+                      f"climb needs at its slowest speed; set FW_P_LIM_MAX >= {math.ceil(need):g} "
+                      "(or lower envelope.climb_max_m_s)")
+    return PASS, (f"at or above {need:.1f} deg, the pitch of the envelope's climb at its slowest "
+                  "speed")
+
+
 PX4_RULES = (
-    ParamRule("COM_OF_LOSS_T", _range(
-        lambda p: 0.5, lambda p: 5.0,
-        "above the setpoint re-send period; at most 5 s so a dead companion is noticed"), "s"),
+    Px4Rule("COM_OF_LOSS_T", "s", _px4_of_loss),
+    Px4Rule("COM_OBL_RC_ACT", "", _px4_obl_action),
+    Px4Rule("FW_AIRSPD_MIN", "m/s", _px4_airspd_min),
+    Px4Rule("FW_AIRSPD_MAX", "m/s", _px4_airspd_max),
+    Px4Rule("FW_AIRSPD_STALL", "m/s", _px4_airspd_stall),
+    Px4Rule("FW_R_LIM", "deg", _px4_roll_lim),
+    Px4Rule("FW_P_LIM_MAX", "deg", _px4_pitch_lim),
 )
 MIN_FIRMWARE = {"ardupilot": (4, 5, 0), "px4": (1, 14, 0)}
 KIND_NAMES = {"ardupilot": "ArduPilot", "px4": "PX4"}
@@ -398,18 +510,29 @@ def _check_autopilot(probe: _Probe, params: Params, expected: str, timeout_s: fl
             problems.append(f"{fw} is older than the supported "
                             f"{'.'.join(map(str, MIN_FIRMWARE[kind]))}")
     values: dict[str, float] = {}
+    items: list[tuple[str, str]] = []
     for rule in ARDUPILOT_RULES if kind == "ardupilot" else PX4_RULES:
         msg = _read_param(probe, rule.name, min(timeout_s, 3.0))
         if msg is None:
-            problems.append(f"{rule.name}: no PARAM_VALUE answer (parameter missing on this firmware?)")
+            missing = f"{rule.name}: no PARAM_VALUE answer (parameter missing on this firmware?)"
+            if isinstance(rule, Px4Rule):
+                items.append((FAIL, missing))
+            else:
+                problems.append(missing)
             continue
         val = param_as_float(msg, kind)
         values[rule.name] = val
-        why = rule.check(val, params) if math.isfinite(val) else "is not a finite number"
-        if why:
-            problems.append(f"{rule.name} = {val:g} {rule.unit} {why}")
+        if isinstance(rule, Px4Rule):
+            verdict, why = (rule.check(val, params) if math.isfinite(val)
+                            else (FAIL, "is not a finite number"))
+            items.append((verdict, f"{rule.name} = {val:g}{' ' + rule.unit if rule.unit else ''} "
+                                   f"{why}"))
+            continue
+        bad = rule.check(val, params) if math.isfinite(val) else "is not a finite number"
+        if bad:
+            problems.append(f"{rule.name} = {val:g} {rule.unit} {bad}")
     units = {r.name: r.unit for r in (*ARDUPILOT_RULES, *PX4_RULES)}
-    shown = ", ".join(f"{k} {v:g} {units[k]}" for k, v in values.items())
+    shown = ", ".join(f"{k} {v:g}{' ' + units[k] if units[k] else ''}" for k, v in values.items())
     detail = f"{KIND_NAMES[kind]} fixed-wing system {sysid}, {fw}; {shown or 'no parameters read'}"
     sig = probe.conn.mav.signing
     if probe.signing is not None and sig.goodsig_count:
@@ -425,7 +548,9 @@ def _check_autopilot(probe: _Probe, params: Params, expected: str, timeout_s: fl
                         "and ignores unsigned requests: give --signing-key FILE")
     data = {"kind": kind, "sysid": sysid, "params": values, "firmware": fw,
             **_signing_data(probe)}
-    return Check(name, FAIL if problems else PASS, detail, tuple(problems), data)
+    verdicts = {v for v, _ in items}
+    verdict = (FAIL if problems or FAIL in verdicts else WARN if WARN in verdicts else PASS)
+    return Check(name, verdict, detail, tuple(problems), data, tuple(items))
 
 
 def _signing_data(probe: _Probe) -> dict[str, Any]:

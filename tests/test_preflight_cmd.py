@@ -85,15 +85,18 @@ def test_autopilot_parameter_out_of_range_is_red(capsys, good_table, zenoh_peer,
 
 
 def test_px4_offboard_loss_timeout_and_old_firmware(capsys, good_table, zenoh_peer):
-    with StandInAutopilot("px4", params={"COM_OF_LOSS_T": 1.0}, version=(1, 15, 2)) as ap:
+    from tests.test_preflight_px4 import FIT_PX4
+
+    with StandInAutopilot("px4", params=FIT_PX4, version=(1, 15, 2)) as ap:
         rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
                                extra=("--autopilot", "px4"))
     assert rc == 0 and v == ALL_PASS and "COM_OF_LOSS_T 1 s" in out, out
-    with StandInAutopilot("px4", params={"COM_OF_LOSS_T": 10.0}, version=(1, 12, 0)) as ap:
+    with StandInAutopilot("px4", params={**FIT_PX4, "COM_OF_LOSS_T": 10.0},
+                          version=(1, 12, 0)) as ap:
         rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
                                extra=("--autopilot", "px4"))
     assert rc == 1 and v["autopilot"] == "FAIL"
-    assert "COM_OF_LOSS_T = 10 s must be in [0.5, 5]" in out
+    assert "[FAIL] COM_OF_LOSS_T = 10 s a dead companion's last setpoint is flown for 10 s" in out
     assert "firmware 1.12.0 is older than the supported 1.14.0" in out
 
 

@@ -72,8 +72,9 @@ def test_wrong_autopilot_kind_red(capsys, good_table, zenoh_peer):
         assert "expected ArduPilot, but system 1 is PX4" in out
         rc, v, out = preflight(capsys, table=good_table, mavlink=url, connect=zenoh_peer,
                                extra=("--autopilot", "px4"))
-        assert rc == 0 and v == ALL_PASS and "PX4 fixed-wing system 1, firmware 1.15.0" in out, out
-        assert "COM_OF_LOSS_T 1 s" in out
+        # stock PX4's COM_OBL_RC_ACT (Position mode) warns: test_preflight_px4.py
+        assert rc == 0 and v == {**ALL_PASS, "autopilot": "WARN"}, out
+        assert "PX4 fixed-wing system 1, firmware 1.15.0" in out and "COM_OF_LOSS_T 1 s" in out
 
 
 def test_guided_timeout_out_of_range_red(capsys, good_table, zenoh_peer):

@@ -1,6 +1,7 @@
 """``relay-companion preflight --params P --table T --mavlink CONN [--signing-key FILE]
-[--zenoh-config CFG] [--connect E]``: is this board fit to fly? One plain verdict per check, in order; exit 0 only
-if every check passes (1 if any fails, 2 for a usage error).
+[--zenoh-config CFG] [--connect E]``: is this board fit to fly? One plain verdict per check, in order
+(PX4: one more per parameter, indented under the autopilot's); exit 0 only if every check passes
+or only warns (1 if any fails, 2 for a usage error).
 
 Defaults come from the service's environment file, so on the board (service stopped: the
 serial port can only be opened once)::
@@ -16,7 +17,7 @@ import os
 import sys
 
 from companion.preflight import (
-    PASS,
+    WARN,
     Check,
     check_autopilot,
     check_params,
@@ -55,6 +56,8 @@ def _line(c: Check) -> str:
     out = f"[{c.verdict}] {c.name:<10} {c.detail}"
     for prob in c.problems:
         out += f"\n{'':7}{'':<10} - {prob}"
+    for verdict, text in c.items:
+        out += f"\n{'':7}{'':<10} [{verdict}] {text}"
     return out
 
 
@@ -96,13 +99,16 @@ def run(args: argparse.Namespace) -> int:
                          allow_unsigned=args.signing_allow_unsigned))
     emit(check_zenoh(options_from_args(args), params.mission.name if params else None,
                      args.zenoh_timeout_s))
-    bad = [c.name for c in results if c.verdict != PASS]
+    bad = [c.name for c in results if not c.ok]
+    warned = [c.name for c in results if c.verdict == WARN]
     if args.json:
-        print(json.dumps({"fit_to_fly": not bad, "checks": [
+        print(json.dumps({"fit_to_fly": not bad, "warnings": warned, "checks": [
             {"name": c.name, "verdict": c.verdict, "detail": c.detail, "problems": list(c.problems),
+             "items": [{"verdict": v, "text": t} for v, t in c.items],
              "data": c.data} for c in results]}, indent=2, default=str))
     elif bad:
         print(f"NOT FIT TO FLY: {len(bad)} of {len(results)} checks did not pass ({', '.join(bad)})")
     else:
-        print(f"FIT TO FLY: all {len(results)} checks passed")
+        print(f"FIT TO FLY: all {len(results)} checks passed"
+              + (f", with warnings ({', '.join(warned)}): read the [WARN] lines" if warned else ""))
     return 1 if bad else 0

@@ -48,9 +48,13 @@ DENIED: int = int(mav.MAV_RESULT_DENIED)
 UNSUPPORTED: int = int(mav.MAV_RESULT_UNSUPPORTED)
 FAILED: int = int(mav.MAV_RESULT_FAILED)
 
+# Stock PX4 (1.14-1.15 parameter reference) except the airframe's speeds: FW_AIRSPD_MAX 30 and
+# TRIM 20 m/s (stock 20 / 15) fit the JSBSim relay_uav. FW_AIRSPD_STALL 7 m/s and
+# COM_OBL_RC_ACT 0 (Position mode) are stock, as relay-companion preflight reads them.
 DEFAULT_PARAMS = {
     "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0.0, "NAV_LOITER_RAD": 80.0,
-    "FW_AIRSPD_MIN": 10.0, "FW_AIRSPD_MAX": 30.0, "FW_AIRSPD_TRIM": 20.0, "FW_R_LIM": 50.0,
+    "FW_AIRSPD_MIN": 10.0, "FW_AIRSPD_MAX": 30.0, "FW_AIRSPD_TRIM": 20.0,
+    "FW_AIRSPD_STALL": 7.0, "FW_R_LIM": 50.0,
     "FW_P_LIM_MAX": 30.0, "FW_P_LIM_MIN": -30.0, "FW_T_CLMB_MAX": 5.0, "FW_T_SINK_MAX": 5.0,
     "RTL_RETURN_ALT": 60.0, "MIS_TAKEOFF_ALT": 50.0, "MAV_SYS_ID": 1.0,
 }
