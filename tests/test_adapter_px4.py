@@ -1,5 +1,5 @@
 """PX4 offboard adapter: attitude+thrust stream with its own speed loop, position+velocity
-option, priming, hold, stall guard, envelope."""
+option, priming, hold, stall guard, envelope, the bank slew after (re-)engagement."""
 
 from __future__ import annotations
 
@@ -227,6 +227,139 @@ def test_a_non_finite_path_angle_never_poisons_the_height_integral(params):
 
 
 # --- against the real thing: the emulated PX4 (JSBSim relay_uav) over real UDP, lockstep ---
+# --- the bank slew after (re-)engagement (as the ArduPlane adapter's) -------------------------
+def _rate(params) -> float:
+    return math.radians(params.companion.engage_bank_rate_deg_s)
+
+
+def _fly(ad, times, cmd, st, cmd_every_s=0.5):
+    """Commands at ``cmd_every_s`` (the first at times[0]), streams in between: the
+    (time, Sent) of every setpoint sent, in order."""
+    out, next_cmd = [], times[0]
+    for t in times:
+        if t >= next_cmd - 1e-9:
+            sent = ad.command(cmd, st(t) if callable(st) else st, t)
+            next_cmd = t + cmd_every_s
+        else:
+            sent = ad.stream(st(t) if callable(st) else st, t)
+        out += [(t, s) for s in sent]
+    return out
+
+
+def _roll(sent) -> float:
+    return float(sent.values["roll_rad"])
+
+
+def test_px4_first_setpoint_slews_from_the_measured_bank_then_passes_unchanged(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    step = _rate(params) * ad.stream_period_s  # 2 deg at 20 deg/s and 10 Hz
+    measured = math.radians(-30.0)  # a restarted companion finds the plane banked left
+    target = -math.radians(params.envelope.bank_max_deg)  # what LVFG asks at once
+    cmd = GuidanceCommand(20.0, 5.0, 0.0, 0.0)
+    (s,) = ad.command(cmd, px4_state(bank_rad=measured), 9.0)
+    assert _roll(s) == pytest.approx(target) and "bank_slew" not in s.clamped  # not engaged
+    ad.engage(px4_state(bank_rad=measured), 10.0)
+    times = [10.0 + 0.1 * k for k in range(16)]
+    # the aircraft follows; only the first setpoint is taken from the measured bank
+    sent = _fly(ad, times, cmd, lambda t: px4_state(bank_rad=measured - 0.02 * (t - 10.0)))
+    r = [_roll(s) for _, s in sent]
+    assert r[0] == pytest.approx(measured - step)  # one step from where the aircraft is
+    n = round((measured - target) / step)  # 10 steps to the target
+    assert r[:n] == pytest.approx([measured - step * (k + 1) for k in range(n)])
+    assert all("bank_slew" in s.clamped for _, s in sent[:n - 1])
+    assert r[n - 1] == pytest.approx(target)  # reached (to rounding: the slew ends a step on)
+    assert all("bank_slew" not in s.clamped for _, s in sent[n + 1:])
+    assert r[n:] == pytest.approx([target] * (len(r) - n))
+    # slewing is over: a command the other way is sent as it is (no lag in normal flight)
+    (s,) = ad.command(GuidanceCommand(20.0, -5.0, 0.0, 0.0), px4_state(bank_rad=target), 11.7)
+    assert _roll(s) == pytest.approx(-target) and "bank_slew" not in s.clamped
+
+
+def test_px4_every_slewed_step_is_bounded_by_rate_times_dt(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    rate, period = _rate(params), ad.stream_period_s
+    # irregular: streams early (gated), late, a fresh command right after a stream
+    times = [10.0, 10.03, 10.1, 10.3, 10.4, 10.5, 10.51, 10.62, 10.9, 11.0, 11.05, 11.2, 11.5]
+    ad.engage(px4_state(), 10.0)
+    sent = _fly(ad, times, GuidanceCommand(20.0, -5.0, 0.0, 0.0), px4_state(bank_rad=0.0))
+    assert len(sent) >= 10 and all("bank_slew" in s.clamped for _, s in sent)
+    prev_t, prev_r = None, 0.0  # measured: level
+    for t, s in sent:
+        dt = period if prev_t is None else min(max(t - prev_t, 0.0), period)
+        assert abs(_roll(s) - prev_r) <= rate * dt + 1e-9, (t, _roll(s), prev_r)
+        prev_t, prev_r = t, _roll(s)
+    assert 0.0 < _roll(sent[0][1]) < _roll(sent[-1][1]) < math.radians(params.envelope.bank_max_deg)
+
+
+def test_px4_every_engagement_restarts_the_slew(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    step = _rate(params) * ad.stream_period_s
+    cmd, lvl = GuidanceCommand(20.0, 5.0, 0.0, 0.0), px4_state(bank_rad=0.0)
+    ad.engage(lvl, 10.0)
+    sent = _fly(ad, [10.0 + 0.1 * k for k in range(30)], cmd, lvl)
+    assert _roll(sent[-1][1]) == pytest.approx(-math.radians(params.envelope.bank_max_deg))
+    banked = px4_state(bank_rad=math.radians(10.0))
+    leaves = (ad.release, lambda: ad.hold(Orbit(0.0, 0.0, 90.0, 45.0), lvl, 13.0), lambda: None)
+    for k, leave in enumerate(leaves):
+        leave()
+        t = 14.0 + k
+        ad.engage(banked, t)
+        (s,) = ad.command(cmd, banked, t)
+        assert _roll(s) == pytest.approx(math.radians(10.0) - step) and "bank_slew" in s.clamped
+
+
+def test_px4_measured_bank_beyond_the_envelope_or_not_finite(params):
+    lim = math.radians(params.envelope.bank_max_deg)
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    step = _rate(params) * ad.stream_period_s
+    cmd = GuidanceCommand(20.0, 5.0, 0.0, 0.0)  # target hard left
+    ad.engage(px4_state(bank_rad=math.radians(70.0)), 10.0)  # measured 70 deg right
+    (s,) = ad.command(cmd, px4_state(bank_rad=math.radians(70.0)), 10.0)
+    assert _roll(s) == pytest.approx(lim)  # 70 - 2 = 68 deg: the envelope still wins
+    assert {"bank", "bank_slew"} <= set(s.clamped)
+    for k, bad in enumerate((math.nan, math.inf, -math.inf)):  # an unknown bank: taken as level
+        ad.engage(px4_state(), 11.0 + k)
+        (s,) = ad.command(cmd, px4_state(bank_rad=bad), 11.0 + k)
+        assert _roll(s) == pytest.approx(-step) and math.isfinite(s.values["pitch_rad"])
+        (s2,) = ad.stream(px4_state(bank_rad=bad), 11.1 + k)  # later steps: from the last sent
+        assert _roll(s2) == pytest.approx(-2 * step)
+
+
+def test_px4_no_course_rate_wind_up_while_slewing(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    w = 0.3
+    target = -math.atan(20.0 * w / 9.80665)  # 31.5 deg left: 16 steps of 2 deg from level
+    ad.engage(px4_state(), 10.0)
+    # the plane never turns at all while the bank is slewed (measured course rate 0)
+    sent = _fly(ad, [10.0 + 0.1 * k for k in range(26)], GuidanceCommand(20.0, w, 0.0, 0.0),
+                px4_state(turn_rate_rad_s=0.0))
+    r = [_roll(s) for _, s in sent]
+    k_end = next(k for k, (_, s) in enumerate(sent) if "bank_slew" not in s.clamped)
+    assert r[k_end] == pytest.approx(target)  # reached with no integral behind it...
+    assert r[-1] < target - 0.01  # ...which only then starts to bank harder for the missing rate
+
+
+def test_px4_slew_rate_from_the_params_and_preflight_uses_the_stream_rate(params):
+    import dataclasses
+
+    from companion.adapters.px4 import DEFAULT_STREAM_HZ
+    from companion.preflight import PX4_STREAM_HZ
+
+    slow = dataclasses.replace(params, companion=dataclasses.replace(
+        params.companion, engage_bank_rate_deg_s=4.0))
+    port = RecordingPort()
+    ad = Px4Adapter(port, slow, ORIGIN, stream_hz=20.0)
+    ad.engage(px4_state(), 10.0)
+    (s,) = ad.command(GuidanceCommand(20.0, 5.0, 0.0, 0.0), px4_state(), 10.0)
+    assert _roll(s) == pytest.approx(-math.radians(4.0) / 20.0)
+    assert PX4_STREAM_HZ == DEFAULT_STREAM_HZ  # COM_OF_LOSS_T is checked against it
+
+
 class LinkPort:
     """The adapter's port onto a tests.emulator_link.Link (real MAVLink bytes over UDP)."""
 
@@ -328,3 +461,36 @@ def test_emulated_px4_speed_step_keeps_its_height(flight):
     down = flight.fly(8.0, GuidanceCommand(16.0, 0.0, 0.0, 0.0))
     assert abs(down[-1].airspeed_m_s - 16.0) < 0.7
     assert max(abs(s.z_m - z0) for s in up + down) < 4.0
+
+
+def test_emulated_px4_restarted_companion_slews_from_the_planes_bank(flight, params):
+    """A companion restarted in a 40 deg left turn, asked for a hard right turn at once: the
+    first setpoint is one step from the plane's measured bank, and the plane rolls at the slew
+    rate instead of snapping 90 deg across (real MAVLink to the emulated PX4 on JSBSim)."""
+    w_left = 9.80665 * math.tan(math.radians(40.0)) / 20.0
+    flight.fly(6.0, GuidanceCommand(20.0, w_left, 0.0, 0.0))
+    measured = flight.state().bank_rad
+    assert measured < math.radians(-30.0)  # banked left (right wing up)
+    ad = Px4Adapter(LinkPort(flight.link), params, flight.origin)  # the new companion
+    flight.ad = ad
+    rate = _rate(params)
+    s0 = flight.state()
+    ad.engage(s0, flight.w.t_s)
+    t0, sent, rolls = flight.w.t_s, [], []
+    right = GuidanceCommand(20.0, -1.0, 0.0, 0.0)  # hard right: the envelope's +50 deg
+    next_cmd = t0
+    while flight.w.t_s < t0 + 1.5:
+        s = flight.state()
+        if flight.w.t_s >= next_cmd - 1e-9:
+            sent += ad.command(right, s, flight.w.t_s)
+            next_cmd += 0.5
+        else:
+            sent += ad.stream(s, flight.w.t_s)
+        flight.link.pump(0.05)
+        rolls.append((flight.w.t_s - t0, flight.state().bank_rad))
+    assert abs(_roll(sent[0]) - s0.bank_rad) <= rate * ad.stream_period_s + 1e-9
+    assert "bank_slew" in sent[0].clamped
+    # what the plane did: no faster than the slew (+ a little lag/overshoot of its roll loop)
+    for t, r in rolls:
+        assert r - s0.bank_rad <= rate * (t + ad.stream_period_s) + math.radians(3.0), (t, rolls)
+    assert rolls[-1][1] > s0.bank_rad + math.radians(15.0)  # and it does roll right

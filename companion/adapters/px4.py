@@ -9,6 +9,12 @@ take an airspeed through offboard setpoints, so this adapter streams at ``stream
   setpoints bypass PX4's own TECS, so the adapter does its job (measured in SITL, see
   docs/results.md):
   roll = -atan(v w_eff / g) (CCW course rate -> left wing down) with the course-rate loop;
+  after every engagement (``engage``: a fresh or restarted companion, after a release or a
+  hand-back) the roll slews from the *measured* bank (ATTITUDE roll) to that command at
+  ``companion.engage_bank_rate_deg_s`` at most (:class:`BankSlew`, as the ArduPlane adapter):
+  the first setpoint within rate x stream period of the aircraft's bank (2 deg at 20 deg/s and
+  10 Hz), each later one within rate x dt of the one before; then setpoints pass unchanged.
+  The course-rate integral is held at zero while the slew limits the roll;
   pitch = asin(climb / v) + the trim pitch at this airspeed and bank (:func:`trim_pitch`: the
   angle of attack grows as n / v^2; a fixed trim made a slow, banked plane sink and stop
   turning) + a PI height loop on z_ref(t) = z at the command + climb (t - t_cmd) - a speed
@@ -37,6 +43,7 @@ import math
 from pymavlink import mavutil
 
 from companion.adapters.base import (
+    BankSlew,
     CommandRefused,
     Envelope,
     MavlinkPort,
@@ -58,6 +65,7 @@ TYPE_MASK_ATTITUDE_THRUST = 0x07
 TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048
 TYPE_MASK_POS_ONLY = TYPE_MASK_POS_VEL | 8 | 16 | 32
 METHODS = ("attitude", "position")
+DEFAULT_STREAM_HZ = 10.0  # setpoints between solves (preflight sizes COM_OF_LOSS_T on it)
 PX4_MAIN_AUTO, PX4_AUTO_LOITER = 4, 3
 HEIGHT_INTEG_M = 5.0  # climb-error integral clamp (m): ki_height x this = its pitch authority
 SPEED_INTEG_M = 10.0  # speed-error integral clamp (m): ki_speed x this = its thrust authority
@@ -95,7 +103,7 @@ class Px4Adapter:
         origin: GeoOrigin,
         *,
         method: str = "attitude",
-        stream_hz: float = 10.0,
+        stream_hz: float = DEFAULT_STREAM_HZ,
         lookahead_s: float = 1.0,
         thrust_trim: float = 0.56,
         pitch_trim_rad: float = -0.006,
@@ -134,6 +142,10 @@ class Px4Adapter:
         self.k_speed_pitch = k_speed_pitch
         self.envelope = Envelope(params.envelope)
         self.loop = TurnRateLoop()
+        # after every engagement the roll slews from the measured bank, as ArduPlane's does; a
+        # setpoint stands one stream period, so the first is within rate x period of it
+        self.slew = BankSlew(math.radians(params.companion.engage_bank_rate_deg_s),
+                             self.stream_period_s)
         self.refused = 0
         self._cmd: GuidanceCommand | None = None
         self._w_eff = 0.0
@@ -150,7 +162,9 @@ class Px4Adapter:
         return mode == self.control_mode
 
     def engage(self, state: VehicleState, now_s: float) -> list[Sent]:
+        """Fresh start in OFFBOARD: loops reset, and the roll slews from the measured bank."""
         self.loop.reset()
+        self.slew.start()
         self._speed_integ = 0.0
         self._height_integ = 0.0
         self._prime_pos = None
@@ -161,6 +175,7 @@ class Px4Adapter:
         self._plan = ()
         self._prime_pos = None
         self.loop.reset()
+        self.slew.stop()
 
     def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
         """While waiting for the operator: a position setpoint where the vehicle is."""
@@ -224,6 +239,11 @@ class Px4Adapter:
         v = max(s.airspeed_m_s, 1.0)
         v_wing = max(v, env.airspeed_min_m_s)
         roll = self.envelope.bank(course_rate_to_roll(self._w_eff, v_wing), clamped)
+        roll, slewed = self.slew.limit(roll, s.bank_rad, now_s)
+        if slewed:
+            clamped.append("bank_slew")  # in the tick log's "clamped" of what is sent
+            self.loop.reset()  # no course-rate wind-up while the aircraft lags the slew on purpose
+            roll = self.envelope.bank(roll, clamped)  # the measured bank may be beyond it
         n = load_factor(roll)
         # PX4's TECS keeps a banked plane above stall x sqrt(load factor); offboard attitude
         # setpoints bypass it, so the adapter does the same to the speed it aims at
@@ -268,8 +288,10 @@ class Px4Adapter:
         Envelope.check(roll=roll, pitch=pitch, yaw=yaw, thrust=thrust)  # last look before the wire
         self.port.set_attitude_target(TYPE_MASK_ATTITUDE_THRUST,
                                       euler_to_quaternion(roll, pitch, yaw), thrust)
+        # (the measured bank beside the roll sent, for the log, as the ArduPlane adapter's)
         return Sent("attitude_thrust", {"roll_rad": roll, "pitch_rad": pitch, "thrust": thrust,
-                                        "airspeed_cmd_m_s": v_cmd}, tuple(clamped))
+                                        "airspeed_cmd_m_s": v_cmd,
+                                        "bank_measured_rad": s.bank_rad}, tuple(clamped))
 
     def _stream_position(self, cmd: GuidanceCommand, now_s: float) -> Sent:
         clamped: list[str] = []
