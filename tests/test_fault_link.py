@@ -177,8 +177,9 @@ def test_companion_through_loss_latency_reordering_and_an_outage(params, table):
         clock = ExternalClock(wall_timeout_s=1.0)
         link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{relay.front_port}"),
                            clock=clock, origin=ORIGIN_SITL, on_time=clock.set,
-                           use_telemetry_time=True, timeout_s=params.companion.mavlink_timeout_s,
-                           silence_clock=clock)
+                           use_telemetry_time=True, timeout_s=params.companion.mavlink_timeout_s)
+        # silence on the wall clock, as in flight (run_cmd's default); the outage below is
+        # flown at real time so that its 5 s are 5 s of wall time for the companion
         with relay, link:
             relay.start()
             link.start()
@@ -206,14 +207,19 @@ def test_companion_through_loss_latency_reordering_and_an_outage(params, table):
                 clean = _phase(s, 10.0)
                 relay.set_faults(LinkFaults(loss=0.3, latency_s=0.3, jitter_s=0.15))
                 lossy = _phase(s, 20.0)
+                w.speedup = 1.0  # a telemetry clock stops with the link: real time here
+                w.reset_pacing()
                 t_out = w.t_s + 0.5
                 relay.set_faults(LinkFaults(outage=(t_out, t_out + 5.0)))
-                assert s.wait(lambda: comp.supervisor.state == State.LINK_LOST, 6.0)
+                assert s.wait(lambda: comp.supervisor.state == State.LINK_LOST, 6.0,
+                              wall_s=8.0)
                 n_lost = comp.counters.commands
-                s.wait(lambda: w.t_s > t_out + 5.0, 8.0)
+                s.wait(lambda: w.t_s > t_out + 5.0, 8.0, wall_s=8.0)
                 during = comp.counters.commands - n_lost
                 assert s.wait(lambda: comp.supervisor.state == State.ENGAGED, 10.0), \
                     comp.supervisor.reasons
+                w.speedup = 8.0
+                w.reset_pacing()
                 after = _phase(s, 5.0)
             finally:
                 stop.set()
