@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from companion import messages as m
 from companion.adapters import make_adapter
 from companion.clock import ExternalClock
 from companion.frames import GeoOrigin
@@ -32,9 +31,8 @@ from companion.lvfg import Lvfg
 from companion.mavlink_link import MavlinkLink, parse_connection
 from companion.orbit_table import OrbitTable
 from companion.params import load_default_params
-from companion.zenoh_link import Received
 from sim.autopilot.core import DEFAULT_HOME, VehicleConfig
-from sim.bench.bench_soak import _Bus, _table
+from sim.bench.bench_soak import _Bus, _feed_tracks, _table
 from sim.lossy_relay import LinkFaults, LossyRelay
 from sim.world import World
 
@@ -103,20 +101,9 @@ def run(quick: bool) -> dict[str, Any]:
                              expect_pair=False, on_tick=on_tick,
                              make_adapter=lambda k: make_adapter(k, link, params, origin))
 
-            def feeder() -> None:
-                seq = 0
-                while not stop.is_set():
-                    t = clock.now()
-                    seq += 1
-                    pts = tuple(m.TrackPoint(t - d, *convoy) for d in (1.0, 0.0))
-                    with bus.lock:
-                        bus.tracks.append(Received(m.ConvoyTrackMsg(seq, t, pts), t))
-                    clock.sleep_until(t + 0.5)
-                    if clock.now() <= t:
-                        stop.wait(0.01)
-
             threads = [threading.Thread(target=comp.run, args=(stop,), daemon=True),
-                       threading.Thread(target=feeder, daemon=True)]
+                       threading.Thread(target=_feed_tracks, daemon=True,
+                                        args=(bus, clock, stop, lambda _t: convoy, (1.0, 0.0)))]
             for th in threads:
                 th.start()
             t0 = clock.now()

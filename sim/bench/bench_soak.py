@@ -108,6 +108,21 @@ class _Bus:
         return {}
 
 
+def _feed_tracks(bus: _Bus, clock: ExternalClock, stop: threading.Event,
+                 convoy_at: Any, lags_s: tuple[float, ...]) -> None:
+    """Push a convoy track (points at now - lag for each lag) every 0.5 s of ``clock``."""
+    seq = 0
+    while not stop.is_set():
+        t = clock.now()
+        seq += 1
+        pts = tuple(m.TrackPoint(t - d, *convoy_at(t - d)) for d in lags_s)
+        with bus.lock:
+            bus.tracks.append(Received(m.ConvoyTrackMsg(seq, t, pts), t))
+        clock.sleep_until(t + 0.5)
+        if clock.now() <= t:
+            stop.wait(0.01)
+
+
 class _WorldPace:
     """Samples (wall, simulator time) of the world every ``period_s`` of wall time into arrays
     allocated (and touched) up front, so the monitor itself adds nothing to the RSS measured
@@ -273,22 +288,13 @@ def run(quick: bool, *, guidance: str = "nmpc", speedup: float = SPEEDUP,
                              log_file=log_file, expect_pair=False, cost_timer=time.perf_counter,
                              make_adapter=lambda k: make_adapter(k, link, params, origin))
 
-            def feeder() -> None:
-                seq = 0
-                while not stop.is_set():
-                    t = clock.now()
-                    seq += 1
-                    pts = tuple(m.TrackPoint(t - d, 300.0 * math.cos((t - d) / 60.0),
-                                             300.0 * math.sin((t - d) / 60.0))
-                                for d in (1.5, 1.0, 0.5, 0.0))
-                    with bus.lock:
-                        bus.tracks.append(Received(m.ConvoyTrackMsg(seq, t, pts), t))
-                    clock.sleep_until(t + 0.5)
-                    if clock.now() <= t:
-                        stop.wait(0.01)
+            def circling(t: float) -> tuple[float, float]:  # 5 m/s on a 300 m circle
+                return 300.0 * math.cos(t / 60.0), 300.0 * math.sin(t / 60.0)
 
             threads = [threading.Thread(target=comp.run, args=(stop,), daemon=True),
-                       threading.Thread(target=feeder, daemon=True)]
+                       threading.Thread(target=_feed_tracks, daemon=True,
+                                        args=(bus, clock, stop, circling,
+                                              (1.5, 1.0, 0.5, 0.0)))]
             for th in threads:
                 th.start()
             t_start = clock.now()
