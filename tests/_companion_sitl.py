@@ -27,6 +27,7 @@ from companion.lvfg import Lvfg
 from companion.mavlink_link import MavlinkLink, parse_connection
 from companion.nmpc import Nmpc
 from companion.orbit_table import OrbitTable
+from companion.params import Params
 from companion.zenoh_link import Received
 from tests.test_companion_loop import FakeBus
 
@@ -88,6 +89,23 @@ class Sitl:
         return self.world.vehicles[0].vehicle
 
 
+def telemetry_link(udp_port: int, params: Params) -> tuple[ExternalClock, MavlinkLink]:
+    """A MavlinkLink to 127.0.0.1:udp_port whose clock is the telemetry's simulator time
+    (silence on the wall clock, as in flight)."""
+    clock = ExternalClock(wall_timeout_s=1.0)
+    link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{udp_port}"), clock=clock,
+                       origin=ORIGIN_SITL, on_time=clock.set, use_telemetry_time=True,
+                       timeout_s=params.companion.mavlink_timeout_s)
+    return clock, link
+
+
+def wait_first_state(link: MavlinkLink, why: str, wall_s: float = 20.0) -> None:
+    t0 = time.monotonic()
+    while link.state() is None and time.monotonic() - t0 < wall_s:
+        time.sleep(0.02)
+    assert link.state() is not None, why
+
+
 def _feeder(s: Sitl) -> None:
     seq = 0
     while not s.stop.is_set():
@@ -112,17 +130,11 @@ def sitl(params, table_path, *, personality: str = "ardupilot", speedup: float =
     table = OrbitTable.load(table_path)
     with World([cfg], speedup=speedup) as w:
         sv = w.vehicles[0]
-        clock = ExternalClock(wall_timeout_s=1.0)
-        link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{sv.udp_port}"), clock=clock,
-                           origin=ORIGIN_SITL, on_time=clock.set, use_telemetry_time=True,
-                           timeout_s=params.companion.mavlink_timeout_s)
+        clock, link = telemetry_link(sv.udp_port, params)
         with link, table:
             link.start()
             w.start()
-            t0 = time.monotonic()
-            while link.state() is None and time.monotonic() - t0 < 20:
-                time.sleep(0.02)
-            assert link.state() is not None, "no telemetry from the emulator"
+            wait_first_state(link, "no telemetry from the emulator")
             bus = FakeBus(pair_alive=expect_pair)
             log = io.StringIO()
             law = Nmpc(params) if guidance == "nmpc" else Lvfg(params)

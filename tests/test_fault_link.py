@@ -16,17 +16,16 @@ import time
 import pytest
 
 from companion.adapters import make_adapter
-from companion.clock import ExternalClock, ManualClock
+from companion.clock import ManualClock
 from companion.loop import Companion
 from companion.lvfg import Lvfg
-from companion.mavlink_link import MavlinkLink, parse_connection
 from companion.orbit_table import OrbitTable
 from companion.supervisor import State
 from sim.autopilot.core import VehicleConfig
 from sim.lossy_relay import LinkFaults, LossyRelay, RelayError
 from sim.world import World
 from tests._companion_peer import make_table
-from tests._companion_sitl import ORIGIN_SITL, Sitl, _feeder
+from tests._companion_sitl import ORIGIN_SITL, Sitl, _feeder, telemetry_link, wait_first_state
 from tests.test_companion_loop import FakeBus
 
 
@@ -174,20 +173,14 @@ def test_companion_through_loss_latency_reordering_and_an_outage(params, table):
         sv = w.vehicles[0]
         relay = LossyRelay(("127.0.0.1", sv.udp_port), LinkFaults(), seed=3,
                            now=lambda: w.t_s)
-        clock = ExternalClock(wall_timeout_s=1.0)
-        link = MavlinkLink(parse_connection(f"udpout:127.0.0.1:{relay.front_port}"),
-                           clock=clock, origin=ORIGIN_SITL, on_time=clock.set,
-                           use_telemetry_time=True, timeout_s=params.companion.mavlink_timeout_s)
         # silence on the wall clock, as in flight (run_cmd's default); the outage below is
         # flown at real time so that its 5 s are 5 s of wall time for the companion
+        clock, link = telemetry_link(relay.front_port, params)
         with relay, link:
             relay.start()
             link.start()
             w.start()
-            t_wall = time.monotonic()
-            while link.state() is None and time.monotonic() - t_wall < 20:
-                time.sleep(0.02)
-            assert link.state() is not None, "no telemetry through the relay"
+            wait_first_state(link, "no telemetry through the relay")
             bus = FakeBus(pair_alive=False)
             log = io.StringIO()
             comp = Companion(params, uav_id="uav1", orbits=orbits, guidance=Lvfg(params),
