@@ -163,3 +163,6 @@ def test_kernel_options_reach_the_header(real_table, tmp_path):
     with OrbitTable.load(out) as t:
         assert (t.header["gp"]["kernel_height"], t.header["gp"]["kernel_centre"]) == (
             "rbf", "matern25")
+    with pytest.raises(SystemExit):  # an unknown kernel is refused before anything is built
+        gcs_main(["tables", "build", "--out", str(tmp_path / "x.tbl"), "--kernel-height", "sq"])
+    assert not (tmp_path / "x.tbl").exists()
