@@ -163,9 +163,7 @@ class Companion:
 
     def _pair_pending(self, pair: PairPlan | None, now_s: float) -> bool:
         """The pair is alive but no plan of it yet, early after this companion's start."""
-        if self._t_first is None:
-            self._t_first = now_s
-        if pair is not None or not self.expect_pair or self.bus is None:
+        if pair is not None or not self.expect_pair or self.bus is None or self._t_first is None:
             return False
         return bool(self.bus.pair_alive) and now_s - self._t_first < self.p.companion.pair_timeout_s
 
@@ -205,6 +203,8 @@ class Companion:
         t0 = self.clock.now()
         c0 = self.cost_timer() if self.cost_timer else 0.0
         self.counters.ticks += 1
+        if self._t_first is None:
+            self._t_first = t0
         self._ingest_tracks()
         now_m = t0 + self.offset
         link_ok = not self.link.silent()
