@@ -16,6 +16,8 @@ from typing import Any
 
 import zenoh
 
+from companion.zenoh_tls import check_tls
+
 
 class ZenohConfigError(ValueError):
     """The Zenoh config file or an override is not usable; the message says which."""
@@ -70,6 +72,7 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         raise
     except Exception as exc:
         raise ZenohConfigError(f"Zenoh config override rejected: {exc}") from exc
+    check_tls(conf, ZenohConfigError)  # certificate files named in the config, before open
     return conf
 
 
