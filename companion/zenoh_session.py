@@ -16,7 +16,7 @@ from typing import Any
 
 import zenoh
 
-from companion.zenoh_tls import check_tls
+from companion.zenoh_tls import check_tls, tls_hint
 
 
 class ZenohConfigError(ValueError):
@@ -76,9 +76,18 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+class ZenohOpenError(ZenohConfigError):
+    """zenoh.open failed (nothing answers a client, a port in use, a TLS handshake refused)."""
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session (use it as a context manager: ``with open_session(o) as s:``)."""
-    return zenoh.open(build_config(opts))
+    conf = build_config(opts)
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError; its text ends with a Rust source location
+        raise ZenohOpenError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}"
+                             f"{tls_hint(conf, str(exc))}") from exc
 
 
 def add_zenoh_arguments(parser: Any) -> None:

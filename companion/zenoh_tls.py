@@ -106,3 +106,15 @@ def check_tls(conf: Any, fail: Callable[[str], Exception]) -> None:
         raise fail(f"Zenoh TLS: enable_mtls is true and {connect_tls[0]} is a TLS endpoint, but "
                    f"{PREFIX}connect_certificate / connect_private_key are not set (this "
                    "node's client certificate and key)")
+
+
+def tls_hint(conf: Any, error: str) -> str:
+    """What to check when zenoh could not connect over a ``tls/`` endpoint ("" otherwise)."""
+    mode = _get(conf, "mode") or "peer"
+    if "Unable to connect" not in error or not any(
+            e.startswith("tls/") for e in _endpoints(conf, "connect", mode)):
+        return ""
+    return ("; over TLS check that the router's certificate is signed by the CA in "
+            "root_ca_certificate and names the endpoint's address in its subjectAltName, and, "
+            "if the router requires mTLS, that this node has its own certificate from that CA "
+            "(connect_certificate, connect_private_key, enable_mtls: true)")

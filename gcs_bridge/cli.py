@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("gcs_bridge.commands.monitor_cmd", "serve the live operator monitor page on localhost"),
     "relay-point": ("gcs_bridge.commands.relay_point_cmd", "compute (and publish) the intermediate relay loiter point"),
     "feasible": ("gcs_bridge.commands.feasible_cmd", "feasible area and desired orbit at a convoy position (text/JSON + picture)"),
+    "router": ("gcs_bridge.commands.router_cmd", "run the GCS's Zenoh router from a router config (TLS/mTLS, access control)"),
 }
 
 

@@ -15,8 +15,12 @@ with certificates made at test time by the openssl commands of docs/security.md.
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,13 +32,21 @@ import zenoh
 from companion import messages as m
 from companion.clock import ManualClock
 from companion.zenoh_link import ZenohLink
-from companion.zenoh_session import ZenohConfigError, ZenohOptions, build_config, open_session
+from companion.zenoh_session import (
+    ZenohConfigError,
+    ZenohOpenError,
+    ZenohOptions,
+    build_config,
+    open_session,
+)
 from gcs_bridge.convoy import TrackConfig, publish_loop
 from gcs_bridge.routes import Route
 from gcs_bridge.sources.route_player import RoutePlayer
 from tests.tls_certs import Pki, have_openssl, issue, make_ca
 
-DEPLOY = Path(__file__).resolve().parent.parent / "companion" / "deploy"
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "companion" / "deploy"
+RELAY_GCS = [sys.executable, "-c", "import sys; from gcs_bridge.cli import main; sys.exit(main())"]
 TLS = "transport/link/tls/"
 MISSION = "demo"
 
@@ -159,7 +171,7 @@ def test_mtls_refuses_a_client_without_a_certificate_or_from_another_ca(pki, por
             open_session(_client(port, ours, "gcs")) as gcs:
         for opts in (_client(port, ours, None),  # only the CA, no certificate of its own
                      _client(port, ours, "gcs", cert=other)):  # CN gcs, but from another CA
-            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            with pytest.raises(ZenohOpenError, match=r"Unable to connect.*; over TLS check that"):
                 open_session(opts)
         # in peer mode the session opens (peers retry), but the router never lets it in
         got: list[bytes] = []
@@ -175,6 +187,23 @@ def test_mtls_refuses_a_client_without_a_certificate_or_from_another_ca(pki, por
     assert got == [] and routers == [] and peers == []
 
 
+def test_relay_gcs_convoy_with_a_refused_certificate_is_a_clear_error(pki, port, tmp_path, capsys):
+    from gcs_bridge.cli import main as relay_gcs
+
+    ours, other = pki
+    cfg = tmp_path / "intruder.json5"
+    cfg.write_text((DEPLOY / "zenoh-tls-client-gcs.json5").read_text()
+                   .replace("/etc/convoy-relay/tls/ca.pem", ours.ca)
+                   .replace("/etc/convoy-relay/tls/", f"{other.folder}/")
+                   .replace("127.0.0.1:7447", f"127.0.0.1:{port}"))
+    with open_session(_router(port, ours)):
+        rc = relay_gcs(["convoy", "--case", "case1", "--time", "wall", "--zenoh-config",
+                        str(cfg), "--count", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert "cannot open the Zenoh session: Unable to connect" in err and "enable_mtls" in err
+
+
 def test_the_companion_refuses_a_router_it_cannot_verify(pki):
     ours, other = pki
     cases = [(other, "router", {}),  # a stranger's router, certificate from another CA
@@ -182,7 +211,7 @@ def test_the_companion_refuses_a_router_it_cannot_verify(pki):
     for ca, server, extra in cases:
         p = _port()
         with open_session(_router(p, ca, mtls=False, acl=False, server=server)):
-            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            with pytest.raises(ZenohOpenError, match=r"Unable to connect.*subjectAltName"):
                 open_session(_client(p, ours, "uav1", extra=extra))
     # control: the same name mismatch with the name check off connects (so it was the check)
     p = _port()
@@ -317,3 +346,55 @@ def test_the_shipped_tls_files_parse_and_allow_only_tls():
         assert conf.get_json("transport/link/protocols") == '["tls"]', f.name
         assert conf.get_json(TLS + "enable_mtls") == "true", f.name
 
+
+
+# --- relay-gcs router: the shipped router file, edited as the docs say, in its own process ------
+def _installed(tmp: Path, name: str, pki: Pki, port: int) -> str:
+    """The shipped file with the certificate folder and the port an operator would set."""
+    text = (DEPLOY / f"zenoh-tls-{name}.json5").read_text()
+    out = tmp / f"zenoh-tls-{name}.json5"
+    out.write_text(text.replace("/etc/convoy-relay/tls/", f"{pki.folder}/")
+                   .replace("127.0.0.1:7447", f"127.0.0.1:{port}"))
+    return str(out)
+
+
+def test_relay_gcs_router_process_carries_the_track_over_mtls(pki, port, tmp_path):
+    ours, _ = pki
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([*RELAY_GCS, "router", "--zenoh-config",
+                             _installed(tmp_path, "router", ours, port), "--for-s", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        first = proc.stdout.readline()  # type: ignore[union-attr]  # blocks until it is up
+        assert "Zenoh router up" in first, first + proc.stderr.read()  # type: ignore[union-attr]
+        assert f"tls/127.0.0.1:{port}" in first and "mTLS on" in first and "access control on" in first
+        link = ZenohLink(ZenohOptions(config_file=_installed(tmp_path, "client-uav1", ours, port)),
+                         mission=MISSION, uav_id="uav1", pair_id=None, now=time.monotonic)
+        gcs_cfg = _installed(tmp_path, "client-gcs", ours, port)
+        with link, open_session(ZenohOptions(config_file=gcs_cfg)) as gcs:
+            pub = _publisher_ready(gcs)
+            pub.put(_track(7, "gcs"))
+            assert _wait(lambda: bool(link._tracks))
+        assert [r.msg.seq for r in link.take_tracks()] == [7]
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert "Zenoh router: stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    (["--zenoh-config", "CLIENT"], "has mode 'client': relay-gcs router needs a router config"),
+    ([], "no listen endpoint"),
+    (["--listen", "tls/127.0.0.1:7447"], "needs transport/link/tls/listen_certificate"),
+    (["--listen", "tcp/127.0.0.1:1", "--zenoh-mode", "peer"], "--zenoh-mode does not apply"),
+])
+def test_relay_gcs_router_bad_input_is_a_clear_error(capsys, argv, match):
+    from gcs_bridge.cli import main as relay_gcs
+
+    argv = [str(DEPLOY / "zenoh-secure-client-gcs.json5") if a == "CLIENT" else a for a in argv]
+    assert relay_gcs(["router", *argv]) == 2
+    assert match in capsys.readouterr().err
