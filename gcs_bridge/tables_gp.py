@@ -19,6 +19,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gcs_bridge.tables_gp_fast import FastLmlOptimizer
+from gcs_bridge.tables_gp_fast import predict as fast_predict
+
 FloatArray = NDArray[np.float64]
 
 #: fewer usable training nodes than this in a tile: no GP there (cells stay invalid unless a
@@ -100,8 +103,10 @@ def _describe(gp: Any, kind: str) -> dict[str, Any]:
 
 
 def make_gp(train_step_m: float, span_m: float, seed: int, restarts: int,
-            kernel: str = "rbf", noise_floor: float = 1e-6) -> Any:
-    """The regressor used for every tile (exposed so tests can reproduce a tile's GP)."""
+            kernel: str = "rbf", noise_floor: float = 1e-6, optimizer: Any = "fmin_l_bfgs_b") -> Any:
+    """The regressor used for every tile (exposed so tests can reproduce a tile's GP).
+    ``optimizer``: scikit-learn's default, or a :class:`~gcs_bridge.tables_gp_fast.
+    FastLmlOptimizer` for the training data (what :func:`fit_gp` uses: same optimum)."""
     from sklearn.gaussian_process import GaussianProcessRegressor
 
     return GaussianProcessRegressor(
@@ -110,6 +115,7 @@ def make_gp(train_step_m: float, span_m: float, seed: int, restarts: int,
         n_restarts_optimizer=restarts,
         random_state=seed,
         copy_X_train=False,
+        optimizer=optimizer,
     )
 
 
@@ -135,17 +141,18 @@ def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int, kernel: str 
         pick = np.sort(np.random.default_rng(seed).choice(len(x), task.hyper_subset, replace=False))
         xs, ys = x[pick], y[pick]
     nf = task.noise_floor
-    sub = _fit(make_gp(task.train_step_m, span, seed, task.restarts, kernel, nf), xs, ys)
+    # L-BFGS-B as scikit-learn runs it, on a closed-form likelihood (tables_gp_fast)
+    opt = FastLmlOptimizer(xs, ys, kernel)
+    sub = _fit(make_gp(task.train_step_m, span, seed, task.restarts, kernel, nf, opt), xs, ys)
     if task.restarts == 0 and _at_bound(sub.kernel_):
         # the optimum sits on a bound: try random starts before accepting it
-        sub = _fit(make_gp(task.train_step_m, span, seed, 3, kernel, nf), xs, ys)
+        sub = _fit(make_gp(task.train_step_m, span, seed, 3, kernel, nf, opt), xs, ys)
     if len(x) > task.hyper_subset:
         gp = GaussianProcessRegressor(
             kernel=sub.kernel_, normalize_y=True, optimizer=None, copy_X_train=False
         )
-        gp = _fit(gp, x, y)
-        gp.log_marginal_likelihood_value_ = gp.log_marginal_likelihood(gp.kernel_.theta)
-        return gp
+        # (with optimizer=None, fit itself sets log_marginal_likelihood_value_ at theta)
+        return _fit(gp, x, y)
     return sub
 
 
@@ -166,7 +173,7 @@ def predict_std(gp: Any, pts: FloatArray, step_m: float,
     the std is smooth on the scale of the kernel's length this saves ~3/4 of the O(n^2 m)
     triangular solves). ``step_m`` 0: exact at every point."""
     if step_m <= 0:
-        return np.asarray(gp.predict(pts, return_std=True)[1], dtype=np.float64)
+        return np.asarray(fast_predict(gp, pts, return_std=True)[1], dtype=np.float64)
     o = pts.min(axis=0) if origin is None else np.asarray(origin, dtype=np.float64)
     g = (pts - o) / step_m
     i0 = np.floor(g + 1e-9).astype(np.int64)
@@ -182,7 +189,7 @@ def predict_std(gp: Any, pts: FloatArray, step_m: float,
                     (1 - f[:, 0]) * f[:, 1], f[:, 0] * f[:, 1]])
     need[inv[wts > 0]] = True
     vals = np.zeros(len(uniq))
-    vals[need] = gp.predict(o + step_m * uniq[need].astype(np.float64), return_std=True)[1]
+    vals[need] = fast_predict(gp, o + step_m * uniq[need].astype(np.float64), return_std=True)[1]
     return np.asarray(np.sum(wts * vals[inv], axis=0), dtype=np.float64)
 
 
@@ -205,7 +212,7 @@ def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
         k = min(len(pts), _STD_CHECK_CELLS)
         pick = np.random.default_rng(seed).choice(len(pts), k, replace=False)
         lat = predict_std(gp, pts[pick], step_m, origin=pts.min(axis=0))
-        exact = np.asarray(gp.predict(pts[pick], return_std=True)[1], dtype=np.float64)
+        exact = np.asarray(fast_predict(gp, pts[pick], return_std=True)[1], dtype=np.float64)
         err = float(np.percentile(np.abs(lat - exact) / np.maximum(exact, 1e-12), 99))
         if err <= STD_LATTICE_TOL:
             return predict_chunked(gp, pts), predict_std(gp, pts, step_m), (
@@ -223,8 +230,9 @@ PREDICT_BLOCK = 2048
 
 
 def predict_chunked(gp: Any, pts: FloatArray, return_std: bool = False) -> Any:
-    """``gp.predict`` in blocks of :data:`PREDICT_BLOCK` points: the mean, or (mean, std)."""
-    parts = [gp.predict(pts[a : a + PREDICT_BLOCK], return_std=return_std)
+    """``gp.predict`` in blocks of :data:`PREDICT_BLOCK` points: the mean, or (mean, std)
+    (by :func:`gcs_bridge.tables_gp_fast.predict`: the same numbers, fewer temporaries)."""
+    parts = [fast_predict(gp, pts[a : a + PREDICT_BLOCK], return_std=return_std)
              for a in range(0, len(pts), PREDICT_BLOCK)] or [gp.predict(pts, return_std=return_std)]
     if return_std:
         return (np.concatenate([np.asarray(p[0], dtype=np.float64) for p in parts]),

@@ -1,0 +1,197 @@
+"""Faster inner loops for the tile GPs of :mod:`gcs_bridge.tables_gp`, same numbers.
+
+scikit-learn's ``GaussianProcessRegressor`` stays the GP (fitting, conditioning, the fitted
+state); two of its inner loops are replaced for the kernels the tables use (``C * k(l) +
+White``, ``k`` an isotropic RBF or Matern 1/2, 3/2, 5/2), where its generic kernel algebra
+builds one (n, n, 3) gradient array and several (m, n) temporaries per call:
+
+- :class:`FastLmlOptimizer`, passed as the regressor's ``optimizer``: L-BFGS-B exactly as
+  scikit-learn runs it (``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` from the
+  same starts, the same restarts), on a log marginal likelihood (Eq. 6) and gradient
+  computed in closed form from one distance vector. Same function as scikit-learn's to
+  ~1e-12 (tested); ~3x cheaper per evaluation on 300 nodes.
+- :func:`predict`: the posterior mean (and std) with scikit-learn's arithmetic step for step
+  (``cdist`` of the scaled points, the kernel, ``K @ alpha``, the triangular solve), minus the
+  constant-kernel, white-noise and sum temporaries; bit-identical to ``gp.predict`` (tested).
+
+Anything else (another kernel structure, an anisotropic length scale) falls back to
+scikit-learn's own code.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import cho_solve, cholesky, solve_triangular
+from scipy.linalg.lapack import dpotri
+from scipy.optimize import minimize
+from scipy.spatial.distance import cdist, pdist, squareform
+
+FloatArray = NDArray[np.float64]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+#: scikit-learn's default ``alpha`` (added to the kernel diagonal while fitting)
+_GPR_ALPHA = 1e-10
+
+
+def _base(kernel: Any) -> tuple[float, Any, float] | None:
+    """(signal variance, base kernel, noise) of ``C * k + White``, or None."""
+    from sklearn.gaussian_process.kernels import (
+        RBF,
+        ConstantKernel,
+        Matern,
+        Product,
+        Sum,
+        WhiteKernel,
+    )
+
+    if not (isinstance(kernel, Sum) and isinstance(kernel.k1, Product)
+            and isinstance(kernel.k2, WhiteKernel) and isinstance(kernel.k1.k1, ConstantKernel)):
+        return None
+    base = kernel.k1.k2
+    if type(base) is Matern:
+        if base.nu not in (0.5, 1.5, 2.5):
+            return None
+    elif type(base) is not RBF:
+        return None
+    if np.ndim(base.length_scale) != 0:
+        return None
+    return float(kernel.k1.k1.constant_value), base, float(kernel.k2.noise_level)
+
+
+def kind_of(base: Any) -> str:
+    """``"rbf"``, ``"matern05"``, ``"matern15"`` or ``"matern25"`` for a base kernel."""
+    from sklearn.gaussian_process.kernels import RBF
+
+    if type(base) is RBF:
+        return "rbf"
+    return {0.5: "matern05", 1.5: "matern15", 2.5: "matern25"}[float(base.nu)]
+
+
+def _corr_and_grad(x: FloatArray, length: float, kind: str) -> tuple[FloatArray, FloatArray]:
+    """Condensed correlation k(r) and its derivative with respect to log(length)."""
+    if kind == "rbf":
+        r2 = pdist(x / length, metric="sqeuclidean")
+        k = np.exp(-0.5 * r2)
+        return k, k * r2
+    r = pdist(x / length, metric="euclidean")
+    if kind == "matern05":
+        k = np.exp(-r)
+        return k, k * r
+    if kind == "matern15":
+        s = math.sqrt(3.0) * r
+        e = np.exp(-s)
+        return (1.0 + s) * e, s * s * e
+    s = math.sqrt(5.0) * r  # matern25
+    e = np.exp(-s)
+    return (1.0 + s + s * s / 3.0) * e, (s * s / 3.0) * (1.0 + s) * e
+
+
+def neg_log_marginal_likelihood(theta: FloatArray, x: FloatArray, y: FloatArray,
+                                kind: str) -> tuple[float, FloatArray]:
+    """Minus the log marginal likelihood of ``C * k(l) + White`` (theta = [log C, log l,
+    log noise], scikit-learn's order) on normalised targets ``y`` (n,) or (n, d), and its
+    gradient; (inf, 0) where the kernel matrix is not positive definite, as scikit-learn."""
+    c, length, noise = (math.exp(float(v)) for v in theta)
+    kc, gc = _corr_and_grad(x, length, kind)
+    n = len(x)
+    corr = squareform(kc)
+    np.fill_diagonal(corr, 1.0)
+    kmat = c * corr
+    kmat[np.diag_indices_from(kmat)] += noise + _GPR_ALPHA
+    yy = y[:, None] if y.ndim == 1 else y
+    try:
+        chol = cholesky(kmat, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return math.inf, np.zeros(3)
+    alpha = cho_solve((chol, True), yy, check_finite=False)
+    d = yy.shape[1]
+    lml = (-0.5 * float(np.einsum("ik,ik->", yy, alpha))
+           - d * float(np.log(np.diag(chol)).sum()) - d * 0.5 * n * _LOG_2PI)
+    inv, info = dpotri(chol, lower=1)  # K^-1 from the factor (lower triangle; upper is 0)
+    if info != 0:
+        return math.inf, np.zeros(3)
+    w = alpha @ alpha.T
+    w -= d * (inv + inv.T - np.diag(np.diag(inv)))
+    grad = np.array([
+        0.5 * c * float(np.einsum("ij,ij->", w, corr)),
+        0.5 * c * float(np.einsum("ij,ij->", w, squareform(gc))),
+        0.5 * noise * float(np.trace(w)),
+    ])
+    return -lml, -grad
+
+
+class FastLmlOptimizer:
+    """``optimizer`` for ``GaussianProcessRegressor``: L-BFGS-B as scikit-learn runs it, on
+    :func:`neg_log_marginal_likelihood` of the training data given here (the regressor's
+    own ``obj_func`` is not called). ``x`` as passed to ``fit``; ``y`` likewise (it is
+    normalised here the way the regressor normalises it)."""
+
+    def __init__(self, x: FloatArray, y: FloatArray, kind: str) -> None:
+        from sklearn.preprocessing._data import _handle_zeros_in_scale
+
+        y = np.asarray(y, dtype=np.float64)
+        mean = np.mean(y, axis=0)
+        std = _handle_zeros_in_scale(np.std(y, axis=0), copy=False)
+        self.x = np.asarray(x, dtype=np.float64)
+        self.y = (y - mean) / std
+        self.kind = kind
+        self.evaluations = 0
+
+    def objective(self, theta: FloatArray) -> tuple[float, FloatArray]:
+        self.evaluations += 1
+        return neg_log_marginal_likelihood(theta, self.x, self.y, self.kind)
+
+    def __call__(self, obj_func: Any, initial_theta: FloatArray,
+                 bounds: FloatArray) -> tuple[FloatArray, float]:
+        from sklearn.exceptions import ConvergenceWarning
+
+        res = minimize(self.objective, initial_theta, method="L-BFGS-B", jac=True,
+                       bounds=bounds)
+        if res.status != 0:  # as sklearn's _check_optimize_result
+            warnings.warn(f"lbfgs failed to converge (status={res.status}): {res.message}",
+                          ConvergenceWarning, stacklevel=2)
+        return res.x, float(res.fun)
+
+
+def predict(gp: Any, x: FloatArray, return_std: bool = False) -> Any:
+    """``gp.predict(x, return_std=...)`` for a fitted regressor, bit for bit, cheaper for
+    ``C * k + White`` kernels (:func:`_base`); other kernels go to ``gp.predict``."""
+    parts = _base(gp.kernel_)
+    if parts is None:
+        return gp.predict(x, return_std=return_std)
+    c, base, noise = parts
+    length = float(np.squeeze(base.length_scale))
+    kind = kind_of(base)
+    x = np.asarray(x, dtype=np.float64)
+    if kind == "rbf":
+        kt = np.exp(-0.5 * cdist(x / length, gp.X_train_ / length, metric="sqeuclidean"))
+    else:
+        r = cdist(x / length, gp.X_train_ / length, metric="euclidean")
+        if kind == "matern05":
+            kt = np.exp(-r)
+        elif kind == "matern15":
+            r *= math.sqrt(3.0)
+            kt = (1.0 + r) * np.exp(-r)
+        else:
+            r *= math.sqrt(5.0)
+            kt = (1.0 + r + r**2 / 3.0) * np.exp(-r)
+    kt *= c
+    mean = kt @ gp.alpha_
+    mean = gp._y_train_std * mean + gp._y_train_mean
+    if mean.ndim > 1 and mean.shape[1] == 1:
+        mean = np.squeeze(mean, axis=1)
+    if not return_std:
+        return mean
+    v = solve_triangular(gp.L_, kt.T, lower=True, check_finite=False)
+    var = np.full(len(x), c) * np.ones(len(x)) + np.full(len(x), noise)
+    var -= np.einsum("ij,ji->i", v.T, v)
+    var[var < 0] = 0.0
+    var = np.outer(var, gp._y_train_std**2).reshape(*var.shape, -1)
+    if var.shape[1] == 1:
+        var = np.squeeze(var, axis=1)
+    return mean, np.sqrt(var)
