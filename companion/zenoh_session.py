@@ -86,7 +86,7 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh.ZError; its text ends with a Rust source location
-        raise ZenohOpenError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0]}"
+        raise ZenohOpenError(f"cannot open the Zenoh session: {str(exc).split(' at /')[0].rstrip()}"
                              f"{tls_hint(conf, str(exc))}") from exc
 
 

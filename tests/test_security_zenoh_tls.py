@@ -55,12 +55,12 @@ pytestmark = pytest.mark.skipif(not have_openssl(), reason="no openssl CLI to ma
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> tuple[Pki, Pki]:
-    """The mission CA (router, gcs, uav1, uav2, rogue, a router cert naming another host)
+    """The mission CA (router, gcs, uav1, uav2, rogue, a router cert with only a DNS name)
     and another CA (a "gcs" client certificate and a "router" server certificate)."""
     base = tmp_path_factory.mktemp("tls")
     ours = make_ca(base / "ours")
     issue(ours, "router", server=True)
-    issue(ours, "elsewhere", ext="subjectAltName=DNS:gcs.invalid\nextendedKeyUsage=serverAuth\n")
+    issue(ours, "dnsonly", ext="subjectAltName=DNS:localhost\nextendedKeyUsage=serverAuth\n")
     for name in ("gcs", "uav1", "uav2", "rogue"):
         issue(ours, name)
     other = make_ca(base / "other", cn="some other CA")
@@ -207,7 +207,7 @@ def test_relay_gcs_convoy_with_a_refused_certificate_is_a_clear_error(pki, port,
 def test_the_companion_refuses_a_router_it_cannot_verify(pki):
     ours, other = pki
     cases = [(other, "router", {}),  # a stranger's router, certificate from another CA
-             (ours, "elsewhere", {})]  # our CA, but the certificate names gcs.invalid only
+             (ours, "dnsonly", {})]  # our CA, but DNS:localhost only: no IP 127.0.0.1 SAN
     for ca, server, extra in cases:
         p = _port()
         with open_session(_router(p, ca, mtls=False, acl=False, server=server)):
@@ -215,20 +215,24 @@ def test_the_companion_refuses_a_router_it_cannot_verify(pki):
                 open_session(_client(p, ours, "uav1", extra=extra))
     # control: the same name mismatch with the name check off connects (so it was the check)
     p = _port()
-    with open_session(_router(p, ours, mtls=False, acl=False, server="elsewhere")), \
+    with open_session(_router(p, ours, mtls=False, acl=False, server="dnsonly")), \
             open_session(_client(p, ours, "uav1", extra={TLS + "verify_name_on_connect": False})
                          ) as s:
         assert list(s.info.routers_zid())
 
 
 # --- (c) access control by certificate CN --------------------------------------------------------
-def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any]:
-    """uav2's companion link listens; rogue (CN rogue, our CA), uav1 and gcs publish a track;
-    rogue then uav1 publish uav1's plan. Returns (track sources delivered, the plan seen after
-    the rogue's, the plan seen after uav1's)."""
+def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any, int]:
+    """uav2's companion link listens, and so does rogue (CN rogue, our CA); rogue, uav1 and
+    gcs publish a track; rogue then uav1 publish uav1's plan. Returns (track sources
+    delivered to uav2, the plan seen after the rogue's, the plan seen after uav1's, how many
+    tracks rogue received)."""
+    eavesdropped: list[bytes] = []
     with _link(port, ours) as link:
         sessions = {n: open_session(_client(port, ours, n)) for n in ("gcs", "rogue", "uav1")}
         try:
+            sessions["rogue"].declare_subscriber(  # its own put is delivered locally: not counted
+                m.key_track(MISSION), lambda s: eavesdropped.append(s.payload.to_bytes()))
             _publisher_ready(sessions["gcs"]).undeclare()
             key = m.key_track(MISSION)
             sessions["rogue"].put(key, _track(1, "rogue"))
@@ -242,7 +246,8 @@ def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any]:
             spoofed = link.pair_plan()
             sessions["uav1"].put(m.key_plan(MISSION, "uav1"), _plan("uav1", 5))
             _wait(lambda: link.pair_plan() is not None and link.pair_plan().msg.seq == 5)  # type: ignore[union-attr]
-            return got, spoofed, link.pair_plan()
+            others = [b for b in eavesdropped if m.decode_track(b).source != "rogue"]
+            return got, spoofed, link.pair_plan(), len(others)
         finally:
             for s in sessions.values():
                 s.close()
@@ -251,8 +256,9 @@ def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any]:
 def test_cert_common_names_admit_gcs_and_uav1_and_refuse_the_rogue(pki, port):
     ours, _ = pki
     with open_session(_router(port, ours)):
-        got, spoofed, plan = _exchange(port, ours)
+        got, spoofed, plan, eavesdropped = _exchange(port, ours)
     assert got == ["gcs"]  # rogue's and uav1's tracks dropped at the router
+    assert eavesdropped == 0  # CN rogue is not in the fleet: it receives nothing
     assert spoofed is None  # rogue (a valid certificate, CN rogue) cannot publish uav1's plan
     assert plan is not None and plan.msg.seq == 5  # CN uav1 can
 
@@ -260,8 +266,8 @@ def test_cert_common_names_admit_gcs_and_uav1_and_refuse_the_rogue(pki, port):
 def test_control_without_access_control_the_rogue_gets_through(pki, port):
     ours, _ = pki
     with open_session(_router(port, ours, acl=False)):
-        got, spoofed, _ = _exchange(port, ours)
-    assert "rogue" in got and "gcs" in got
+        got, spoofed, _, eavesdropped = _exchange(port, ours)
+    assert "rogue" in got and "gcs" in got and eavesdropped >= 1
     assert spoofed is not None and spoofed.msg.seq == 1
 
 
