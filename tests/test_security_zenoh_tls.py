@@ -382,6 +382,11 @@ def test_relay_gcs_router_process_carries_the_track_over_mtls(pki, port, tmp_pat
             pub.put(_track(7, "gcs"))
             assert _wait(lambda: bool(link._tracks))
         assert [r.msg.seq for r in link.take_tracks()] == [7]
+        from companion.preflight import check_zenoh  # preflight's zenoh line, over mTLS
+
+        check = check_zenoh(ZenohOptions(config_file=_installed(tmp_path, "client-uav1", ours,
+                                                                port)), MISSION, timeout_s=3.0)
+        assert check.verdict == "PASS" and "1 router(s)" in check.detail, check.detail
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
