@@ -224,9 +224,10 @@ def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
     return mean, std, how
 
 
-#: prediction points per block: the (block x n) cross-covariance stays in cache-friendly
-#: tens of MB instead of ~100 MB per temporary for a whole tile (same values, bit for bit)
-PREDICT_BLOCK = 2048
+#: prediction points per block: the (block x n) cross-covariance stays in cache (~4 MB at
+#: n = 900; 512 was 6 % cheaper than 2048, 1024 and 256) instead of ~100 MB per temporary
+#: for a whole tile (same values, bit for bit: tested)
+PREDICT_BLOCK = 512
 
 
 def predict_chunked(gp: Any, pts: FloatArray, return_std: bool = False) -> Any:

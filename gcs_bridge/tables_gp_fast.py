@@ -168,18 +168,27 @@ def predict(gp: Any, x: FloatArray, return_std: bool = False) -> Any:
     length = float(np.squeeze(base.length_scale))
     kind = kind_of(base)
     x = np.asarray(x, dtype=np.float64)
+    # in place where scikit-learn allocates (same operations, so the same bits)
     if kind == "rbf":
-        kt = np.exp(-0.5 * cdist(x / length, gp.X_train_ / length, metric="sqeuclidean"))
+        kt = cdist(x / length, gp.X_train_ / length, metric="sqeuclidean")
+        kt *= -0.5
+        np.exp(kt, out=kt)
     else:
-        r = cdist(x / length, gp.X_train_ / length, metric="euclidean")
+        kt = cdist(x / length, gp.X_train_ / length, metric="euclidean")
         if kind == "matern05":
-            kt = np.exp(-r)
+            np.negative(kt, out=kt)
+            np.exp(kt, out=kt)
         elif kind == "matern15":
-            r *= math.sqrt(3.0)
-            kt = (1.0 + r) * np.exp(-r)
+            kt *= math.sqrt(3.0)
+            e = np.negative(kt)
+            np.exp(e, out=e)
+            kt += 1.0
+            kt *= e
         else:
-            r *= math.sqrt(5.0)
-            kt = (1.0 + r + r**2 / 3.0) * np.exp(-r)
+            kt *= math.sqrt(5.0)
+            e = np.negative(kt)
+            np.exp(e, out=e)
+            kt = (1.0 + kt + kt**2 / 3.0) * e
     kt *= c
     mean = kt @ gp.alpha_
     mean = gp._y_train_std * mean + gp._y_train_mean
