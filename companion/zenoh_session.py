@@ -66,6 +66,10 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
             conf.insert_json5(
                 "listen/endpoints", json.dumps([_check_endpoint(e) for e in opts.listen])
             )
+        elif not opts.config_file:
+            # zenoh's own default makes a peer listen on tcp/[::]:0, a port on every
+            # interface of the board: without a config file, listen only where told.
+            conf.insert_json5("listen/endpoints", "[]")
         for key, value in opts.extra.items():
             conf.insert_json5(key, json.dumps(value))
     except ZenohConfigError:

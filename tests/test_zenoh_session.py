@@ -57,3 +57,45 @@ def test_bad_config_file(tmp_path):
     f.write_text("{ mode: 12, ")
     with pytest.raises(ZenohConfigError, match=r"z\.json5"):
         build_config(ZenohOptions(config_file=str(f)))
+
+
+def _listening_ports() -> set[str]:
+    """Local addresses of the TCP sockets in LISTEN state that this process holds."""
+    import os
+
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            link = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    out = set()
+    for table in ("/proc/self/net/tcp", "/proc/self/net/tcp6"):
+        with open(table) as fh:
+            for line in fh.readlines()[1:]:
+                f = line.split()
+                if f[3] == "0A" and f[9] in inodes:  # 0A: TCP_LISTEN
+                    out.add(f[1])
+    return out
+
+
+@pytest.mark.parametrize("config_file", [None, "companion/deploy/zenoh.json5"])
+def test_a_session_listens_nowhere_unless_told(config_file):
+    """zenoh's default peer listens on tcp/[::]:0, a port on every interface of the board;
+    neither our defaults nor the installed companion config may do that."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = str(root / config_file) if config_file else None
+    before = _listening_ports()
+    with open_session(ZenohOptions(config_file=cfg)):
+        assert _listening_ports() - before == set()
+    port = socket.socket()
+    port.bind(("127.0.0.1", 0))
+    ep = f"tcp/127.0.0.1:{port.getsockname()[1]}"
+    port.close()
+    with open_session(ZenohOptions(config_file=cfg, listen=(ep,))):
+        new = _listening_ports() - before
+        assert len(new) == 1 and next(iter(new)).startswith("0100007F:")  # 127.0.0.1 only
