@@ -314,6 +314,7 @@ def build_from_function(
             pred_xy_m=cell_xy[cin], train_step_m=tp.train_step_m,
             seed=1000 + 2 * tg.index, restarts=restarts, hyper_subset=hyper_subset,
             kernel_height=kernel_height, kernel_centre=kernel_centre, noise_floor=noise_floor,
+            grid_step_m=tp.grid_step_m,
         ))
 
     # 4. fit, then blend in tile order (a reorder buffer keeps it executor-independent)

@@ -47,6 +47,7 @@ class TileTask:
     kernel_height: str = "matern05"  # one of KERNELS; KERNEL_HEIGHT
     kernel_centre: str = "matern15"  # KERNEL_CENTRE
     noise_floor: float = 1e-6  # lower bound of the (normalised) white-noise level
+    grid_step_m: float = 0.0  # the cells' lattice (tabulated kernel, tables_gp_fast; 0: none)
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,13 +168,13 @@ def _at_bound(kernel: Any) -> bool:
 
 
 def predict_std(gp: Any, pts: FloatArray, step_m: float,
-                origin: FloatArray | None = None) -> FloatArray:
+                origin: FloatArray | None = None, grid_m: float = 0.0) -> FloatArray:
     """GP predictive std at ``pts``: exact at the nodes of a ``step_m`` lattice anchored at
     ``origin`` (default: the points' lower-left corner) and bilinear between them (where
     the std is smooth on the scale of the kernel's length this saves ~3/4 of the O(n^2 m)
     triangular solves). ``step_m`` 0: exact at every point."""
     if step_m <= 0:
-        return np.asarray(fast_predict(gp, pts, return_std=True)[1], dtype=np.float64)
+        return np.asarray(fast_predict(gp, pts, True, grid_m)[1], dtype=np.float64)
     o = pts.min(axis=0) if origin is None else np.asarray(origin, dtype=np.float64)
     g = (pts - o) / step_m
     i0 = np.floor(g + 1e-9).astype(np.int64)
@@ -189,7 +190,7 @@ def predict_std(gp: Any, pts: FloatArray, step_m: float,
                     (1 - f[:, 0]) * f[:, 1], f[:, 0] * f[:, 1]])
     need[inv[wts > 0]] = True
     vals = np.zeros(len(uniq))
-    vals[need] = fast_predict(gp, o + step_m * uniq[need].astype(np.float64), return_std=True)[1]
+    vals[need] = fast_predict(gp, o + step_m * uniq[need].astype(np.float64), True, grid_m)[1]
     return np.asarray(np.sum(wts * vals[inv], axis=0), dtype=np.float64)
 
 
@@ -199,8 +200,8 @@ STD_LATTICE_TOL = 0.05
 _STD_CHECK_CELLS = 256
 
 
-def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
-                 seed: int) -> tuple[FloatArray, FloatArray, str]:
+def mean_and_std(gp: Any, pts: FloatArray, step_m: float, seed: int,
+                 grid_m: float = 0.0) -> tuple[FloatArray, FloatArray, str]:
     """GP mean and predictive std at ``pts``. The std comes from the ``step_m`` lattice
     (:func:`predict_std`) if, on a seeded sample of the points, its 99th-percentile
     relative error against the exact std is under :data:`STD_LATTICE_TOL`; otherwise it is
@@ -211,16 +212,17 @@ def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
     if step_m > 0 and len(pts):
         k = min(len(pts), _STD_CHECK_CELLS)
         pick = np.random.default_rng(seed).choice(len(pts), k, replace=False)
-        lat = predict_std(gp, pts[pick], step_m, origin=pts.min(axis=0))
-        exact = np.asarray(fast_predict(gp, pts[pick], return_std=True)[1], dtype=np.float64)
+        lat = predict_std(gp, pts[pick], step_m, origin=pts.min(axis=0), grid_m=grid_m)
+        exact = np.asarray(fast_predict(gp, pts[pick], True, grid_m)[1], dtype=np.float64)
         err = float(np.percentile(np.abs(lat - exact) / np.maximum(exact, 1e-12), 99))
         if err <= STD_LATTICE_TOL:
-            return predict_chunked(gp, pts), predict_std(gp, pts, step_m), (
+            return predict_chunked(gp, pts, grid_m=grid_m), predict_std(
+                gp, pts, step_m, grid_m=grid_m), (
                 f"{step_m:g} m lattice, bilinear (p99 error {err:.1%})")
         how = f"exact (a {step_m:g} m lattice missed by {err:.0%})"
     else:
         how = "exact"
-    mean, std = predict_chunked(gp, pts, return_std=True)
+    mean, std = predict_chunked(gp, pts, return_std=True, grid_m=grid_m)
     return mean, std, how
 
 
@@ -230,10 +232,11 @@ def mean_and_std(gp: Any, pts: FloatArray, step_m: float,
 PREDICT_BLOCK = 512
 
 
-def predict_chunked(gp: Any, pts: FloatArray, return_std: bool = False) -> Any:
+def predict_chunked(gp: Any, pts: FloatArray, return_std: bool = False,
+                    grid_m: float = 0.0) -> Any:
     """``gp.predict`` in blocks of :data:`PREDICT_BLOCK` points: the mean, or (mean, std)
     (by :func:`gcs_bridge.tables_gp_fast.predict`: the same numbers, fewer temporaries)."""
-    parts = [fast_predict(gp, pts[a : a + PREDICT_BLOCK], return_std=return_std)
+    parts = [fast_predict(gp, pts[a : a + PREDICT_BLOCK], return_std, grid_m)
              for a in range(0, len(pts), PREDICT_BLOCK)] or [gp.predict(pts, return_std=return_std)]
     if return_std:
         return (np.concatenate([np.asarray(p[0], dtype=np.float64) for p in parts]),
@@ -263,8 +266,8 @@ def fit_tile(task: TileTask) -> TileResult:
     with threadpool_limits(1):
         gp_h = fit_gp(x, task.train_height_m, task, task.seed, task.kernel_height)
         gp_c = fit_gp(x, task.train_offset_m, task, task.seed + 1, task.kernel_centre)
-        h, s, std_how = mean_and_std(gp_h, xp, task.std_step_m, task.seed)
-        off = predict_chunked(gp_c, xp)
+        h, s, std_how = mean_and_std(gp_h, xp, task.std_step_m, task.seed, task.grid_step_m)
+        off = predict_chunked(gp_c, xp, grid_m=task.grid_step_m)
     hyper = {
         "n_train": n, "n_hyper": min(n, task.hyper_subset), "height_std": std_how,
         "height": _describe(gp_h, task.kernel_height),

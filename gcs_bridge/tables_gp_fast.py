@@ -25,6 +25,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 from scipy.linalg.lapack import dpotri
@@ -158,9 +159,69 @@ class FastLmlOptimizer:
         return res.x, float(res.fun)
 
 
-def predict(gp: Any, x: FloatArray, return_std: bool = False) -> Any:
+@njit(cache=True, nogil=True)
+def _gather(ix, iy, jx, jy, table, width, out):  # type: ignore[no-untyped-def]
+    """out[a, b] = table[|ix[a] - jx[b]| * width + |iy[a] - jy[b]|]."""
+    for a in range(ix.shape[0]):
+        xa = ix[a]
+        ya = iy[a]
+        for b in range(jx.shape[0]):
+            out[a, b] = table[abs(xa - jx[b]) * width + abs(ya - jy[b])]
+
+
+#: lattice offsets further apart than this (per axis) are not tabulated
+_MAX_TABLE = 2_000_000
+
+
+def _on_lattice(p: FloatArray, origin: FloatArray, step: float) -> NDArray[np.int64] | None:
+    q = (p - origin) / step
+    r = np.rint(q)
+    if not len(q) or float(np.max(np.abs(q - r))) > 1e-6:
+        return None
+    return r.astype(np.int64)
+
+
+def _lattice_cross_kernel(x: FloatArray, xt: FloatArray, c: float, length: float, kind: str,
+                          grid_m: float) -> FloatArray | None:
+    """``C * k(x, xt)`` when every point of both sets lies on one square lattice of spacing
+    ``grid_m`` (the table's cells and training nodes do): the distances then take only
+    the values ``grid_m * hypot(i, j)`` for integer offsets, so the kernel is tabulated
+    once per offset and gathered, instead of one ``exp`` per pair. Same values as the
+    ``cdist`` path to ~1e-15 (rounding of the distance); None off the lattice."""
+    i = _on_lattice(x, xt[0], grid_m)
+    j = _on_lattice(xt, xt[0], grid_m) if i is not None else None
+    if i is None or j is None:
+        return None
+    span = [int(max(i[:, k].max() - j[:, k].min(), j[:, k].max() - i[:, k].min())) + 1
+            for k in (0, 1)]
+    if span[0] * span[1] > _MAX_TABLE:
+        return None
+    ax, ay = np.meshgrid(np.arange(span[0]), np.arange(span[1]), indexing="ij")
+    r = np.hypot(ax, ay) * (grid_m / length)
+    if kind == "rbf":
+        tab = np.exp(-0.5 * r * r)
+    elif kind == "matern05":
+        tab = np.exp(-r)
+    elif kind == "matern15":
+        r *= math.sqrt(3.0)
+        tab = (1.0 + r) * np.exp(-r)
+    else:
+        r *= math.sqrt(5.0)
+        tab = (1.0 + r + r**2 / 3.0) * np.exp(-r)
+    tab *= c
+    out = np.empty((len(x), len(xt)))
+    _gather(np.ascontiguousarray(i[:, 0]), np.ascontiguousarray(i[:, 1]),
+            np.ascontiguousarray(j[:, 0]), np.ascontiguousarray(j[:, 1]),
+            np.ascontiguousarray(tab.ravel()), span[1], out)
+    return out
+
+
+def predict(gp: Any, x: FloatArray, return_std: bool = False, grid_m: float = 0.0) -> Any:
     """``gp.predict(x, return_std=...)`` for a fitted regressor, bit for bit, cheaper for
-    ``C * k + White`` kernels (:func:`_base`); other kernels go to ``gp.predict``."""
+    ``C * k + White`` kernels (:func:`_base`); other kernels go to ``gp.predict``. With
+    ``grid_m`` > 0, points and training nodes on one lattice of that spacing take the
+    tabulated kernel (:func:`_lattice_cross_kernel`: ~5x cheaper than ``cdist`` and
+    ``exp``, equal to ~1e-15 instead of bit for bit)."""
     parts = _base(gp.kernel_)
     if parts is None:
         return gp.predict(x, return_std=return_std)
@@ -168,13 +229,35 @@ def predict(gp: Any, x: FloatArray, return_std: bool = False) -> Any:
     length = float(np.squeeze(base.length_scale))
     kind = kind_of(base)
     x = np.asarray(x, dtype=np.float64)
-    # in place where scikit-learn allocates (same operations, so the same bits)
+    xt = np.asarray(gp.X_train_, dtype=np.float64)
+    kt = _lattice_cross_kernel(x, xt, c, length, kind, grid_m) if grid_m > 0 else None
+    if kt is None:
+        kt = _cross_kernel(x, xt, c, length, kind)
+    mean = kt @ gp.alpha_
+    mean = gp._y_train_std * mean + gp._y_train_mean
+    if mean.ndim > 1 and mean.shape[1] == 1:
+        mean = np.squeeze(mean, axis=1)
+    if not return_std:
+        return mean
+    v = solve_triangular(gp.L_, kt.T, lower=True, check_finite=False)
+    var = np.full(len(x), c) * np.ones(len(x)) + np.full(len(x), noise)
+    var -= np.einsum("ij,ji->i", v.T, v)
+    var[var < 0] = 0.0
+    var = np.outer(var, gp._y_train_std**2).reshape(*var.shape, -1)
+    if var.shape[1] == 1:
+        var = np.squeeze(var, axis=1)
+    return mean, np.sqrt(var)
+
+
+def _cross_kernel(x: FloatArray, xt: FloatArray, c: float, length: float, kind: str) -> FloatArray:
+    """``C * k(x, xt)`` as scikit-learn computes it (``cdist`` of the scaled points), in
+    place where scikit-learn allocates (same operations, so the same bits)."""
     if kind == "rbf":
-        kt = cdist(x / length, gp.X_train_ / length, metric="sqeuclidean")
+        kt = cdist(x / length, xt / length, metric="sqeuclidean")
         kt *= -0.5
         np.exp(kt, out=kt)
     else:
-        kt = cdist(x / length, gp.X_train_ / length, metric="euclidean")
+        kt = cdist(x / length, xt / length, metric="euclidean")
         if kind == "matern05":
             np.negative(kt, out=kt)
             np.exp(kt, out=kt)
@@ -190,17 +273,4 @@ def predict(gp: Any, x: FloatArray, return_std: bool = False) -> Any:
             np.exp(e, out=e)
             kt = (1.0 + kt + kt**2 / 3.0) * e
     kt *= c
-    mean = kt @ gp.alpha_
-    mean = gp._y_train_std * mean + gp._y_train_mean
-    if mean.ndim > 1 and mean.shape[1] == 1:
-        mean = np.squeeze(mean, axis=1)
-    if not return_std:
-        return mean
-    v = solve_triangular(gp.L_, kt.T, lower=True, check_finite=False)
-    var = np.full(len(x), c) * np.ones(len(x)) + np.full(len(x), noise)
-    var -= np.einsum("ij,ji->i", v.T, v)
-    var[var < 0] = 0.0
-    var = np.outer(var, gp._y_train_std**2).reshape(*var.shape, -1)
-    if var.shape[1] == 1:
-        var = np.squeeze(var, axis=1)
-    return mean, np.sqrt(var)
+    return np.asarray(kt, dtype=np.float64)

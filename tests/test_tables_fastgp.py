@@ -102,3 +102,39 @@ def test_other_kernels_fall_back_to_sklearn() -> None:
         m0, s0 = gp.predict(q, return_std=True)
         m1, s1 = predict(gp, q, return_std=True)
         assert np.array_equal(m0, m1) and np.array_equal(s0, s1)
+
+
+def _lattice_data(d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Training nodes every 4 m (some missing, like masked nodes) and query cells every 1 m
+    of one lattice, shifted off the origin like a tile's local frame."""
+    rng = np.random.default_rng(4)
+    gx, gy = np.meshgrid(np.arange(0.0, 64.0, 4.0), np.arange(0.0, 48.0, 4.0))
+    nodes = np.column_stack([gx.ravel(), gy.ravel()])
+    nodes = nodes[rng.random(len(nodes)) > 0.2] - np.array([31.7, 22.3])
+    base = 40.0 + 8.0 * np.sin(nodes[:, 0] / 9.0) + 12.0 * (nodes[:, 1] > 1.0)
+    y = base if d == 1 else np.column_stack([base, nodes[:, 0] - 0.3 * base])
+    cx, cy = np.meshgrid(np.arange(-3.0, 66.0), np.arange(-2.0, 50.0))
+    cells = np.column_stack([cx.ravel(), cy.ravel()]) - np.array([31.7, 22.3])
+    return nodes, y, cells
+
+
+@pytest.mark.parametrize("kind", KERNELS)
+@pytest.mark.parametrize("d", [1, 2])
+def test_lattice_kernel_equals_the_cdist_path(kind: str, d: int) -> None:
+    x, y, cells = _lattice_data(d)
+    gp = make_gp(4.0, 64.0, 0, 0, kind).fit(x, y)
+    m0, s0 = predict(gp, cells, return_std=True)
+    m1, s1 = predict(gp, cells, return_std=True, grid_m=1.0)
+    assert not np.array_equal(m0, m1)  # really the other path (rounding differs)
+    np.testing.assert_allclose(m1, m0, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(s1, s0, rtol=1e-6, atol=1e-9)  # std at nodes ~0: cancellation
+
+
+def test_off_lattice_points_take_the_exact_path() -> None:
+    x, y, cells = _lattice_data(1)
+    gp = make_gp(4.0, 64.0, 0, 0, "matern05").fit(x, y)
+    q = cells[:200] + np.array([0.25, 0.0])  # not on the 1 m lattice
+    for grid in (1.0, 3.0):  # the queries lie on neither lattice
+        m0, s0 = gp.predict(q, return_std=True)
+        m1, s1 = predict(gp, q, return_std=True, grid_m=grid)
+        assert np.array_equal(m0, m1) and np.array_equal(s0, s1)
