@@ -29,7 +29,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from companion import messages as m
-from companion.adapters.base import Adapter, CommandRefused, Sent
+from companion.adapters.base import Adapter, CommandRefused, KeepsLoiter, Sent
 from companion.clock import Clock
 from companion.convoy_predict import ConvoyTrack, TrackRejected
 from companion.datatypes import Orbit, OrbitLookup, OrbitSource, VehicleState
@@ -256,6 +256,7 @@ class Companion:
         if d.command and state is not None and lookup is not None and adapter is not None:
             if self.last_decision is None or not self.last_decision.command:
                 sent += adapter.engage(state, t0)
+            self._aim_loiter(adapter, lookup)
             out = self._guide(state, lookup, pair)
             if out is not None:
                 if out.status in (GuidanceStatus.FALLBACK_SHIFT, GuidanceStatus.FALLBACK_LVFG):
@@ -285,6 +286,24 @@ class Companion:
         if self.on_tick is not None:
             self.on_tick(d)
         return d
+
+    def _aim_loiter(self, adapter: Adapter, lookup: OrbitLookup) -> None:
+        """ArduPlane: its own GUIDED loiter point follows the current orbit (stage 0, else the
+        last valid one), so a dead companion leaves it circling there; the adapter's command
+        sends it first when due (DO_REPOSITION cancels a CHANGE_HEADING target, which the
+        same command then re-sends), and nothing at all when the command is refused."""
+        if not isinstance(adapter, KeepsLoiter):
+            return
+        if bool(lookup.valid[0]):
+            orbit: Orbit | None = Orbit(
+                float(lookup.centre_xy_m[0, 0]), float(lookup.centre_xy_m[0, 1]),
+                float(lookup.height_m[0]), self.p.orbit.r_d_m)
+        else:
+            orbit = self.last_orbit
+        adapter.aim_loiter(orbit)
+        counts = getattr(adapter, "loiter_counts", None)
+        if isinstance(counts, dict):
+            self.counters.guided_loiter = dict(counts)
 
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
                pair: PairPlan | None) -> GuidanceOutput | None:

@@ -64,6 +64,7 @@ class LoopCounters:
     lookup_errors: int = 0
     hand_backs: int = 0
     releases: int = 0
+    guided_loiter: dict[str, int] = field(default_factory=dict)  # ArduPlane keep_loiter counts
     tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
 
     def flat(self) -> dict[str, int]:
@@ -74,6 +75,7 @@ class LoopCounters:
                "releases": self.releases}
         out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
         out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
+        out.update({f"loiter_{k}": v for k, v in self.guided_loiter.items()})
         return out
 
 

@@ -105,6 +105,8 @@ class CompanionParams:
     pair_timeout_s: float
     mavlink_timeout_s: float
     engage_bank_rate_deg_s: float
+    guided_loiter_period_s: float
+    guided_loiter_move_m: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,6 +178,8 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("nmpc", "mu_wchi"): (_non_negative, ">= 0"),
     ("nmpc", "mu_wgamma"): (_non_negative, ">= 0"),
     ("nmpc", "mu_c"): (_non_negative, ">= 0"),
+    ("companion", "guided_loiter_period_s"): (_non_negative, ">= 0 (0 = off)"),
+    ("companion", "guided_loiter_move_m"): (_non_negative, ">= 0 (0 = on the period only)"),
 }
 
 T = TypeVar("T")

@@ -23,6 +23,18 @@
   aircraft is; once the command is reached, commands pass unchanged. In ``turn="heading"`` the
   slewed bank sets the turn rate and lateral-acceleration limit. The course-rate integral is
   held at zero while the slew limits the bank (the aircraft lags the command by design).
+- guided loiter point (the loop calls ``aim_loiter(orbit)`` every commanding tick; the
+  command then sends it first, before its own messages, via ``keep_loiter``; a refused
+  command sends nothing at all): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT, param2 = 0: never a mode change) at the
+  current orbit's centre and height (clamped to [orbit] h_min_m..h_max_m), radius as the
+  hold's, counter-clockwise, every ``companion.guided_loiter_period_s`` and when the orbit
+  moved more than ``companion.guided_loiter_move_m``. While commanding nothing changes (in
+  GUIDED ArduPlane keeps the roll override, the speed and the altitude targets: Plane::set_mode
+  returns at once, set_guided_WP touches no guided_state; it cancels a CHANGE_HEADING target,
+  which the same tick's command re-sends); when the companion dies, ArduPlane flies to that
+  point after GUIDED_TIMEOUT and circles it. The speed is re-sent after each one (not needed
+  by the source; one message). ACKs are checked on the next calls: a refusal or no ACK in
+  3 s is logged and counted (``loiter_counts``), never raised. docs/reliability.md.
 - hold (hand back): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT only) at the orbit centre,
   radius r_d less ArduPlane's measured ~16 m overshoot, counter-clockwise (param4 < 0) like the
   NMPC's orbits; ArduPlane then loiters there on its own in GUIDED.
@@ -30,11 +42,13 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 from pymavlink import mavutil
 
 from companion.adapters.base import (
+    AckSource,
     BankSlew,
     CommandRefused,
     Envelope,
@@ -57,11 +71,13 @@ from companion.frames import (
 from companion.params import Params
 
 mav = mavutil.mavlink
+log = logging.getLogger(__name__)
 
 TYPE_MASK_ROLL_ONLY = 198  # ignore body rates, throttle; attitude bits -> roll only (ArduPlane)
 TYPE_MASK_ROLL_PITCH = 196
 TYPE_MASK_PITCH_ONLY = 197
 REPOSITION_RADIUS_OVERSHOOT_M = 16.0
+LOITER_ACK_TIMEOUT_S = 3.0  # a guided loiter point with no COMMAND_ACK this long: counted
 TURNS = ("roll", "heading")
 CLIMBS = ("altitude", "pitch")
 
@@ -115,6 +131,15 @@ class ArduPlaneAdapter:
         self._last_speed: tuple[float, float] | None = None  # value, time
         self._override: tuple[float, float] | None = None  # roll, pitch to re-send
         self._last_override_s = -math.inf
+        # the guided loiter point kept on the current orbit (keep_loiter)
+        self.loiter_period_s = params.companion.guided_loiter_period_s
+        self.loiter_move_m = params.companion.guided_loiter_move_m
+        self.loiter_counts = {"sent": 0, "accepted": 0, "refused": 0, "no_ack": 0,
+                              "invalid": 0}
+        self._acks = port if isinstance(port, AckSource) else None
+        self._loiter_last: tuple[float, float, float, float] | None = None  # x, y, z, time
+        self._loiter_pending: tuple[float, tuple[int, float] | None] | None = None
+        self._loiter_orbit: Orbit | None = None  # aimed at by the loop for the next command
 
     def in_control(self, mode: str) -> bool:
         return mode == self.control_mode
@@ -126,6 +151,7 @@ class ArduPlaneAdapter:
         self.slew.start()
         self._last_speed = None
         self._override = None
+        self._loiter_last = None  # the first commanding tick aims the loiter point at once
         return []
 
     def release(self) -> None:
@@ -134,6 +160,9 @@ class ArduPlaneAdapter:
         self._last_speed = None
         self.loop.reset()
         self.slew.stop()
+        self._loiter_last = None
+        self._loiter_pending = None
+        self._loiter_orbit = None
 
     def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
         return []  # GUIDED needs no stream before engagement
@@ -150,6 +179,8 @@ class ArduPlaneAdapter:
             self._override = None
             raise
         out: list[Sent] = []
+        if self._loiter_orbit is not None:  # first: DO_REPOSITION cancels CHANGE_HEADING
+            out.extend(self.keep_loiter(self._loiter_orbit, now_s))
         out.extend(self._speed(cmd.airspeed_m_s, now_s))
         v = max(state.airspeed_m_s, self.params.envelope.airspeed_min_m_s)
         w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
@@ -224,6 +255,78 @@ class ArduPlaneAdapter:
         if self._override is None or now_s - self._last_override_s < 1.0:
             return []
         return [self._send_override(now_s, [])]
+
+    def aim_loiter(self, orbit: Orbit | None) -> None:
+        """The orbit the next command keeps ArduPlane's loiter point on (None: none)."""
+        self._loiter_orbit = orbit
+
+    def keep_loiter(self, orbit: Orbit, now_s: float) -> list[Sent]:
+        """While commanding: ArduPlane's own GUIDED loiter point follows the current orbit
+        (DO_REPOSITION without the mode-change flag), so a dead companion leaves the aircraft
+        circling the last orbit after GUIDED_TIMEOUT. Never raises: a bad orbit is counted
+        (``invalid``) and nothing is sent."""
+        if self.loiter_period_s <= 0.0:
+            return []
+        self._check_loiter_ack(now_s)
+        last = self._loiter_last
+        if last is not None and math.isfinite(now_s):
+            moved = math.hypot(orbit.centre_x_m - last[0], orbit.centre_y_m - last[1])
+            moved = max(moved, abs(orbit.height_m - last[2]))
+            if now_s - last[3] < self.loiter_period_s and not (
+                    self.loiter_move_m > 0.0 and moved > self.loiter_move_m):
+                return []
+        clamped: list[str] = []
+        try:
+            if not math.isfinite(now_s):
+                raise CommandRefused(f"loop time {now_s!r} is not finite: nothing sent")
+            z = self.envelope.height(orbit.height_m, self.params.orbit, clamped)
+            lat, lon, alt_m = hold_target(self.origin, Orbit(orbit.centre_x_m, orbit.centre_y_m,
+                                                             z, orbit.radius_m))
+        except CommandRefused as exc:
+            self.loiter_counts["invalid"] += 1
+            if self.loiter_counts["invalid"] == 1:
+                log.warning("guided loiter point not sent: %s (further ones only counted)", exc)
+            return []
+        radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)
+        before = self._ack_key()
+        self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL,
+                              -1.0, 0.0, radius, -1.0, lat, lon, alt_m)
+        self.loiter_counts["sent"] += 1
+        self._loiter_last = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, now_s)
+        if self._acks is not None and self._loiter_pending is None:
+            self._loiter_pending = (now_s, before)  # else the oldest unanswered one's clock runs
+        self._last_speed = None  # re-sent by this tick's command (defensive; ArduPlane keeps it)
+        return [Sent("guided_loiter", {"lat_e7": float(lat), "lon_e7": float(lon),
+                                       "alt_amsl_m": alt_m, "radius_m": radius},
+                     tuple(clamped))]
+
+    def _ack_key(self) -> tuple[int, float] | None:
+        a = self._acks.ack(mav.MAV_CMD_DO_REPOSITION) if self._acks is not None else None
+        return None if a is None else (int(a.result), float(a.stamp_s))
+
+    def _check_loiter_ack(self, now_s: float) -> None:
+        """The last guided loiter point's COMMAND_ACK: refusals and silence are counted and
+        logged (the first, then every 20th), never raised."""
+        if self._loiter_pending is None:
+            return
+        sent_s, before = self._loiter_pending
+        key = self._ack_key()
+        if key is not None and key != before:
+            self._loiter_pending = None
+            if key[0] == mav.MAV_RESULT_ACCEPTED:
+                self.loiter_counts["accepted"] += 1
+                return
+            self.loiter_counts["refused"] += 1
+            if self.loiter_counts["refused"] % 20 == 1:
+                log.warning("ArduPlane refused the guided loiter point (DO_REPOSITION result "
+                            "%d, %d refused so far): a dead companion would leave it at the "
+                            "previous one", key[0], self.loiter_counts["refused"])
+        elif not (now_s - sent_s <= LOITER_ACK_TIMEOUT_S):
+            self._loiter_pending = None
+            self.loiter_counts["no_ack"] += 1
+            if self.loiter_counts["no_ack"] % 20 == 1:
+                log.warning("no COMMAND_ACK for the guided loiter point within %.0f s "
+                            "(%d so far)", LOITER_ACK_TIMEOUT_S, self.loiter_counts["no_ack"])
 
     def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
         """Hand back: ArduPlane loiters at the last orbit centre by itself (DO_REPOSITION)."""

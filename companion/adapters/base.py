@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
 from companion.frames import GeoOrigin
-from companion.params import EnvelopeParams
+from companion.params import EnvelopeParams, OrbitParams
 
 
 class MavlinkPort(Protocol):
@@ -64,6 +64,31 @@ class Adapter(Protocol):
     def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]: ...
 
     def release(self) -> None: ...
+
+
+class AckLike(Protocol):
+    @property
+    def result(self) -> int: ...
+
+    @property
+    def stamp_s(self) -> float: ...
+
+
+@runtime_checkable
+class AckSource(Protocol):
+    """The latest COMMAND_ACK per command (``MavlinkLink.ack``); a port without it gets no
+    ACK checks."""
+
+    def ack(self, command: int) -> AckLike | None: ...
+
+
+@runtime_checkable
+class KeepsLoiter(Protocol):
+    """An adapter that keeps the autopilot's own loiter point on the current orbit while
+    commanding (ArduPlane GUIDED), so a dead companion leaves the aircraft circling there:
+    ``aim_loiter`` before ``command``, which sends it (first) when due."""
+
+    def aim_loiter(self, orbit: Orbit | None) -> None: ...
 
 
 MAX_POSITION_M = 1e6  # a position or altitude this far from the origin is never sent
@@ -129,6 +154,15 @@ class Envelope:
         if out != theta_rad:
             clamped.append("pitch")
             self._count("pitch")
+        return out
+
+    def height(self, z_m: float, orbit: OrbitParams, clamped: list[str]) -> float:
+        """A loiter height handed to the autopilot: within [h_min_m, h_max_m] of [orbit]."""
+        self.check(height=z_m)
+        out = min(max(z_m, orbit.h_min_m), orbit.h_max_m)
+        if out != z_m:
+            clamped.append("height")
+            self._count("height")
         return out
 
     def lateral_accel(self, a_m_s2: float, clamped: list[str]) -> float:

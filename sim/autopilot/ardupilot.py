@@ -299,13 +299,27 @@ class ArduPlane:
                 return DENIED
         else:
             alt = st.alt_amsl_m
-        v.set_mode(GUIDED)
+        # GCS_MAVLINK_Plane::handle_command_int_do_reposition calls plane.set_mode(GUIDED),
+        # and Plane::set_mode (ArduPlane/system.cpp) returns at once when already in GUIDED:
+        # Mode::enter() is not run, so guided_state (the roll/pitch/throttle overrides, the
+        # CHANGE_SPEED and CHANGE_ALTITUDE targets) survives. Only from another mode
+        # (param2 bit 0) is GUIDED entered and every target reset.
+        was_guided = v.mode == GUIDED
+        if not was_guided:
+            v.set_mode(GUIDED)
+        # ...it then cancels a CHANGE_HEADING target (target_heading_type = GUIDED_HEADING_NONE)
+        self.g.heading_target = None
         n, e = v.ne_of_latlon(lat, lon)
-        radius = v.params["WP_LOITER_RAD"]
+        # set_guided_WP: loiter.direction = -1 (CCW) if WP_LOITER_RAD < 0 or loiter_ccw, and
+        # loiter_ccw = param4 not NaN and not 0; set_radius_and_direction only if param3 > 0,
+        # else ModeGuided's active radius stays (WP_LOITER_RAD after entering GUIDED)
+        ccw = (math.isfinite(c.p4) and c.p4 != 0) or v.params["WP_LOITER_RAD"] < 0
+        radius = abs(v.params["WP_LOITER_RAD"])
         if math.isfinite(c.p3) and c.p3 > 0:
             radius = float(c.p3)
-        # ArduPlane: param4 (yaw) NaN or 0 = clockwise, anything else counter-clockwise
-        v.loiter = LoiterTarget(n, e, alt, radius, ccw=math.isfinite(c.p4) and c.p4 != 0)
+        elif was_guided and v.loiter is not None:
+            radius = v.loiter.radius_m
+        v.loiter = LoiterTarget(n, e, alt, radius, ccw=ccw)
         return ACCEPTED
 
     def attitude_target(self, v: Vehicle, msg: Any) -> None:
