@@ -128,6 +128,8 @@ class GuidanceCounters:
     fallback_lvfg: int = 0
     no_orbit: int = 0
     orbit_filled: int = 0  # stages whose invalid orbit was filled from a neighbour
+    circulation_recoveries: int = 0  # NMPC wrong-way recoveries started (companion.circulation)
+    circulation_ticks: int = 0  # ticks flown with the recovery on
     # the most recent solve times only: a long flight must not grow memory without bound
     solve_time_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
 

@@ -11,6 +11,9 @@ so the decision vector is the N controls plus one slack per stage), solved every
   an exact penalty ``mu_c (s_k + s_k^2 / 2)`` in the cost: the problem is always feasible,
   and with no violation available the slack is zero, so the constraint holds exactly;
 - warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
+- optional wrong-way recovery (not in the paper; ``params.nmpc.q_circ`` > 0): a circulation
+  term switched on while :attr:`Nmpc.circulation` (``companion.circulation``) says the UAV
+  has been circling its orbit clockwise for ``wrong_way_s``;
 - solver by measurement (docs/benchmarks.md): ``sqpmethod`` with the ``daqp`` QP solver and a
   Gauss-Newton Hessian, as generated C code where a compiler is available (the default,
   params.nmpc.solver = "sqpmethod"), or IPOPT; one stacked parameter vector per call.
@@ -31,6 +34,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from companion.circulation import (
+    CirculationMonitor,
+    centre_velocity,
+    circulation_ratio,
+    circulation_shortfall,
+)
 from companion.guidance import (
     FloatArray,
     GuidanceCounters,
@@ -113,13 +122,18 @@ class _Layout:
         return slice(a, a + 3)
 
     @property
-    def nfz(self) -> slice:  # m x (cx, cy, radius, on)
+    def circ(self) -> slice:  # circulation term on/off, orbit-centre velocity (2)
         a = NX + 6 * (self.n + 1) + 3
+        return slice(a, a + 3)
+
+    @property
+    def nfz(self) -> slice:  # m x (cx, cy, radius, on)
+        a = NX + 6 * (self.n + 1) + 6
         return slice(a, a + 4 * self.m)
 
     @property
     def size(self) -> int:
-        return NX + 6 * (self.n + 1) + 3 + 4 * self.m
+        return NX + 6 * (self.n + 1) + 6 + 4 * self.m
 
 
 class Nmpc:
@@ -204,6 +218,8 @@ class Nmpc:
         self.counters = GuidanceCounters()
         self._last: Plan | None = None
         self._lam: FloatArray | None = None
+        w = params.nmpc
+        self.circulation = CirculationMonitor(w.wrong_way_s, w.wrong_way_ratio, 3.0 * self._ts)
 
     # ------------------------------------------------------------------ build
     @property
@@ -229,6 +245,7 @@ class Nmpc:
         hgt = P[lay.height]
         pair = ca.reshape(P[lay.pair], 3, n + 1)
         r_d, pair_on, r_c = P[lay.scalars][0], P[lay.scalars][1], P[lay.scalars][2]
+        circ_on, cvx, cvy = P[lay.circ][0], P[lay.circ][1], P[lay.circ][2]
         nfz = ca.reshape(P[lay.nfz], 4, m) if m else ca.SX(4, 0)
         rd2 = r_d * r_d
         w0 = uav.v0_m_s / r_d
@@ -256,6 +273,9 @@ class Nmpc:
                 ]
             else:
                 res += [math.sqrt(w.p_r) * rt, math.sqrt(w.p_d) * dt, math.sqrt(w.p_h) * ht]
+            if k >= 1 and w.q_circ > 0:  # wrong-way recovery only (companion.circulation)
+                a = circulation_ratio(x, cen[0, k], cen[1, k], cvx, cvy, r_d, uav.v0_m_s, ca)
+                res.append(circ_on * math.sqrt(w.q_circ) * circulation_shortfall(a, ca))
             if k >= 1:
                 s = S[k - 1]
                 d3 = x[IX : IZ + 1] - pair[:, k]
@@ -343,6 +363,7 @@ class Nmpc:
         self._last = None
         self._lam = None
         self._lvfg.reset()
+        self.circulation.reset()
 
     def initial_guess(self, radius_m: float) -> FloatArray:
         """Eq. (38): u = (v0, v0 / r_d, 0) at every stage."""
@@ -364,6 +385,11 @@ class Nmpc:
             pv[lay.pair] = np.repeat(x0[None, IX : IZ + 1] + 1e4, n + 1, axis=0).reshape(-1)
             on = 0.0
         pv[lay.scalars] = (inp.radius_m, on, self._p.nmpc.r_c_m)
+        if self._p.nmpc.q_circ > 0:  # the wrong-way recovery's switch and centre velocity
+            vc = centre_velocity(cen, self._ts)
+            pv[lay.circ] = (1.0 if self.circulation.active else 0.0, vc[0], vc[1])
+        else:
+            pv[lay.circ] = 0.0
         z = np.zeros((self._m, 4))
         z[:, 2] = 1.0
         # zones are kept at the sampling instants only: inflate each so that the straight
@@ -389,7 +415,9 @@ class Nmpc:
         c.orbit_filled += filled
         x0 = state_vector(inp.state)
         if not np.all(np.isfinite(hgt)):
+            self.circulation.reset()
             return self._fallback(inp, x0, t0, "no valid orbit at any stage")
+        self._watch_circulation(inp, x0, cen)
         nw, ng, npar = self._nw, self._ng, self._lay.size
         z = self._zbuf
         if guess is not None:
@@ -444,7 +472,7 @@ class Nmpc:
             solve_time_s=solve_s,
             iterations=-1,
             cost=cost,
-            detail=f"kkt {kkt:.2g}",
+            detail=f"kkt {kkt:.2g}" + ("; wrong-way recovery" if self.circulation.active else ""),
         )
 
     def cost_of(self, inp: GuidanceInput, controls: FloatArray) -> float:
@@ -458,6 +486,24 @@ class Nmpc:
         return float(self._f_fn(w, pv))
 
     # ------------------------------------------------------------------ helpers
+    def _watch_circulation(self, inp: GuidanceInput, x0: FloatArray, cen: FloatArray) -> None:
+        """Wrong-way recovery (companion.circulation): the circulation term is switched on
+        while the monitor says so (and counted)."""
+        if self._p.nmpc.q_circ <= 0:
+            return
+        vc = centre_velocity(cen, self._ts)
+        a = float(circulation_ratio(x0, float(cen[0, 0]), float(cen[0, 1]), float(vc[0]),
+                                    float(vc[1]), inp.radius_m, self._p.uav.v0_m_s))
+        mon = self.circulation
+        mon.update(inp.state.stamp_s, a)
+        if mon.started:
+            # the warm start is kept: the shifted plan already turns the way the SQP will
+            # continue (measured: Eq. 38's counter-clockwise guess turns outside-orbit UAVs
+            # outwards and costs 2-3 m of orbit distance, docs/results.md)
+            self.counters.circulation_recoveries += 1
+        if mon.active:
+            self.counters.circulation_ticks += 1
+
     def _warm_start(self, inp: GuidanceInput) -> FloatArray:
         """Eq. (39) from the last own plan, else Eq. (38)."""
         last = self._last

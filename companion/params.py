@@ -86,6 +86,9 @@ class NmpcParams:
     r_c_m: float
     solver: str
     max_iter: int
+    q_circ: float
+    wrong_way_s: float
+    wrong_way_ratio: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,6 +183,7 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("nmpc", "mu_c"): (_non_negative, ">= 0"),
     ("companion", "guided_loiter_period_s"): (_non_negative, ">= 0 (0 = off)"),
     ("companion", "guided_loiter_move_m"): (_non_negative, ">= 0 (0 = on the period only)"),
+    ("nmpc", "q_circ"): (_non_negative, ">= 0"),
 }
 
 T = TypeVar("T")
