@@ -13,6 +13,9 @@ builds one (n, n, 3) gradient array and several (m, n) temporaries per call:
 - :func:`predict`: the posterior mean (and std) with scikit-learn's arithmetic step for step
   (``cdist`` of the scaled points, the kernel, ``K @ alpha``, the triangular solve), minus the
   constant-kernel, white-noise and sum temporaries; bit-identical to ``gp.predict`` (tested).
+  Given the lattice that holds both the query points and the training nodes (``grid_m``:
+  the table's 1 m cells and 4 m nodes), the cross-kernel is tabulated once per integer
+  offset and gathered instead (equal to ~1e-15, ~5x cheaper than ``cdist`` + ``exp``).
 
 Anything else (another kernel structure, an anisotropic length scale) falls back to
 scikit-learn's own code.
