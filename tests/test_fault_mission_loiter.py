@@ -1,0 +1,129 @@
+"""A dead ArduPlane companion leaves its UAV circling the last orbit (not the parking point).
+
+One real multi-process Case 1 mission (Zenoh router, JSBSim world with the emulated ArduPlane,
+relay-gcs convoy, two relay-companion run with the NMPC): uav1's companion is SIGKILLed at
+24 s and stays dead until 42 s of the 44 s mission (``--fault uav1@24+18``). While it
+commanded, it kept ArduPlane's own GUIDED loiter point on its current orbit
+(``companion.guided_loiter_period_s``); after GUIDED_TIMEOUT ArduPlane flies to that point and
+circles it, within radio range of the convoy, instead of heading for the point where GUIDED
+was entered at the start of the mission (the parking point), as it did before.
+
+Asserted on uav1's tick log (the loiter point it last aimed at), the world's ground truth and
+the companion's process log (no refusal of the loiter point).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sim.mission import MissionConfig, MissionRun, run_mission
+from sim.mission_faults import KillRestart
+
+DURATION_S = 44.0
+KILL = KillRestart("uav1", 24.0, 18.0)
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
+    from sim.mission import load_case_route
+
+    route = load_case_route("case1")
+    xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
+    lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
+    base = tmp_path_factory.mktemp("loiterfault")
+    table = base / "case1-area.tbl"
+    res = subprocess.run(
+        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(table),
+         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
+         "--no-progress"], capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
+                        table_path=table, out_dir=base / "run", duration_s=DURATION_S,
+                        speedup=4.0, relay=False, monitor=False, progress=False,
+                        faults=(KILL,))
+    return run_mission(cfg)
+
+
+def _ticks(run: MissionRun, name: str) -> list[dict[str, Any]]:
+    return [json.loads(x) for x in run.logs[name].read_text().splitlines()]
+
+
+def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun) -> None:
+    run = flown
+    cp = run.params.companion
+    assert cp.guided_loiter_period_s > 0
+    kill_sim = run.t0_sim_s + KILL.at_s
+    rows = [r for r in _ticks(run, "uav1") if r["t"] < kill_sim]
+    # while it commanded, it aimed ArduPlane's loiter point at its orbit: on the first
+    # commanding tick, then at least every period (or sooner, as the orbit moved)
+    aims = [(r["t"], s) for r in rows for s in r.get("sent", []) if s["kind"] == "guided_loiter"]
+    engaged = [r["t"] for r in rows if r["state"] in ("engaged", "degraded")]
+    assert engaged and aims and aims[0][0] == engaged[0]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(aims)]
+    assert all(g <= cp.guided_loiter_period_s + cp.tick_s + 1e-6 for g in gaps), gaps
+    last = next(r for r in reversed(rows) if "orbit0" in r)
+    ox, oy, oh = last["orbit0"]
+    # the loiter point last sent, in the map frame (the world's home is the map origin)
+    from companion.frames import GeoOrigin
+
+    spec = json.loads((run.config.out_dir / "logs" / "world_spec.json").read_text())
+    home = GeoOrigin(*spec["home"])
+    a = aims[-1][1]
+    cx, cy, _ = (float(v) for v in home.mavlink_to_enu(int(a["lat_e7"]), int(a["lon_e7"]), 0))
+    assert math.hypot(cx - ox, cy - oy) <= cp.guided_loiter_move_m + 1.0  # ~the last orbit
+    assert a["radius_m"] == pytest.approx(run.params.orbit.r_d_m - 16.0)
+    # ArduPlane keeps the last GUIDED_CHANGE_ALTITUDE target (guided_state survives; the
+    # reposition's altitude is only used without one): the height it was flying at + lead
+    z_last = next(x["target_z_m"] for r in reversed(rows) for x in r.get("sent", [])
+                  if x["kind"] == "change_altitude")
+    # ArduPlane never refused it (the companion logs refusals and missing ACKs)
+    plog = (run.config.out_dir / "logs" / "companion-uav1.log").read_text()
+    assert "refused the guided loiter point" not in plog
+    assert "no COMMAND_ACK for the guided loiter point" not in plog
+    # the truth, from GUIDED_TIMEOUT + the flight over until the restart
+    from sim.mission import FOLLOWERS
+
+    sid = dict(FOLLOWERS)["uav1"]
+    s = run.truth.samples
+    truth0 = json.loads(run.logs["truth"].read_text().splitlines()[0])
+    park = next((v["x"], v["y"]) for v in truth0["v"] if v["id"] == sid)  # GUIDED entered
+    window = [row for t, row in zip(s.t_s, s.uav[sid], strict=True)
+              if KILL.at_s + 10.0 <= t <= KILL.up_s]
+    assert len(window) >= 12
+    d_orbit = [math.hypot(row[0] - cx, row[1] - cy) for row in window]
+    heights = [row[2] for row in window]
+    # the circle flown (algebraic least-squares fit: a partial turn's mean is not its centre)
+    w = np.array([row[:2] for row in window])
+    sol = np.linalg.lstsq(np.c_[w, np.ones(len(w))], -(w ** 2).sum(axis=1), rcond=None)[0]
+    fx, fy = -sol[0] / 2, -sol[1] / 2
+    fr = math.sqrt(max(fx * fx + fy * fy - sol[2], 0.0))
+    modes = {m for t, m in zip(s.t_s, s.mode[sid], strict=True) if KILL.at_s <= t <= KILL.up_s}
+    print(f"LOITER-FAULT uav1: loiter point ({cx:.0f}, {cy:.0f}) m, "
+          f"{math.hypot(cx - ox, cy - oy):.1f} m from the last orbit ({ox:.0f}, {oy:.0f}, "
+          f"{oh:.0f}) m; parking point ({park[0]:.0f}, {park[1]:.0f}) m, "
+          f"{math.hypot(park[0] - cx, park[1] - cy):.0f} m from it; "
+          f"{KILL.at_s + 10:.0f}-{KILL.up_s:.0f} s (kill at {KILL.at_s:.0f} s): distance to the "
+          f"loiter point {min(d_orbit):.1f}-{max(d_orbit):.1f} m, circle flown: centre "
+          f"{math.hypot(fx - cx, fy - cy):.1f} m from the loiter point and "
+          f"{math.hypot(fx - park[0], fy - park[1]):.0f} m from the parking point, radius "
+          f"{fr:.1f} m; height {min(heights):.1f}-{max(heights):.1f} m (last altitude target "
+          f"{z_last:.1f} m, last orbit {oh:.0f} m); {len(aims)} loiter points sent; "
+          f"modes {sorted(modes)}")
+    assert modes == {"GUIDED"}  # stays in GUIDED (no mode change was ever asked)
+    # circling the loiter point. Commanded r_d - 16 m = 29 m (the hand-back's radius: real
+    # ArduPlane flew ~16 m wide); at 20 m/s that needs a 55 deg bank, so the emulated L1
+    # loiter saturates at the bank limit and flies a wider, offset circle (~60 m)
+    assert max(d_orbit) < 80.0, d_orbit
+    assert math.hypot(fx - cx, fy - cy) < 35.0 and 20.0 < fr < 80.0, (fx, fy, fr)
+    assert abs(sum(heights) / len(heights) - z_last) < 5.0
+    # and not the parking point (the old behaviour: a WP_LOITER_RAD circle about it)
+    assert math.hypot(park[0] - cx, park[1] - cy) > 60.0  # (the geometry tells them apart)
+    assert math.hypot(fx - park[0], fy - park[1]) > 45.0
