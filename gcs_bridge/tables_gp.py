@@ -19,7 +19,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs_bridge.tables_gp_fast import FastLmlOptimizer
+from gcs_bridge.tables_gp_fast import (
+    FastLmlOptimizer,
+    fitted_log_marginal_likelihood,
+    keep_theta,
+)
 from gcs_bridge.tables_gp_fast import predict as fast_predict
 
 FloatArray = NDArray[np.float64]
@@ -149,11 +153,15 @@ def fit_gp(x: FloatArray, y: FloatArray, task: TileTask, seed: int, kernel: str 
         # the optimum sits on a bound: try random starts before accepting it
         sub = _fit(make_gp(task.train_step_m, span, seed, 3, kernel, nf, opt), xs, ys)
     if len(x) > task.hyper_subset:
+        # keep_theta: no optimisation and no likelihood evaluation inside fit (optimizer=None
+        # would evaluate it, one more kernel matrix and Cholesky); the value comes from the
+        # fitted factor instead, the same number
         gp = GaussianProcessRegressor(
-            kernel=sub.kernel_, normalize_y=True, optimizer=None, copy_X_train=False
+            kernel=sub.kernel_, normalize_y=True, optimizer=keep_theta, copy_X_train=False
         )
-        # (with optimizer=None, fit itself sets log_marginal_likelihood_value_ at theta)
-        return _fit(gp, x, y)
+        gp = _fit(gp, x, y)
+        gp.log_marginal_likelihood_value_ = fitted_log_marginal_likelihood(gp)
+        return gp
     return sub
 
 

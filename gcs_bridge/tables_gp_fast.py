@@ -162,6 +162,23 @@ class FastLmlOptimizer:
         return res.x, float(res.fun)
 
 
+def keep_theta(obj_func: Any, initial_theta: FloatArray,
+               bounds: FloatArray) -> tuple[FloatArray, float]:
+    """``optimizer`` that keeps the kernel's hyper-parameters without evaluating anything
+    (set ``log_marginal_likelihood_value_`` from :func:`fitted_log_marginal_likelihood`)."""
+    return np.asarray(initial_theta, dtype=np.float64), math.nan
+
+
+def fitted_log_marginal_likelihood(gp: Any) -> float:
+    """The log marginal likelihood of a fitted regressor at its hyper-parameters, from its
+    Cholesky factor and weights (what ``gp.log_marginal_likelihood(theta)`` recomputes)."""
+    y = gp.y_train_[:, None] if gp.y_train_.ndim == 1 else gp.y_train_
+    alpha = gp.alpha_[:, None] if gp.alpha_.ndim == 1 else gp.alpha_
+    n, d = (int(v) for v in y.shape)
+    return (-0.5 * float(np.einsum("ik,ik->", y, alpha))
+            - d * float(np.log(np.diag(gp.L_)).sum()) - d * 0.5 * n * _LOG_2PI)
+
+
 @njit(cache=True, nogil=True)
 def _gather(ix, iy, jx, jy, table, width, out):  # type: ignore[no-untyped-def]
     """out[a, b] = table[|ix[a] - jx[b]| * width + |iy[a] - jy[b]|]."""

@@ -138,3 +138,19 @@ def test_off_lattice_points_take_the_exact_path() -> None:
         m0, s0 = gp.predict(q, return_std=True)
         m1, s1 = predict(gp, q, return_std=True, grid_m=grid)
         assert np.array_equal(m0, m1) and np.array_equal(s0, s1)
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_conditioning_keeps_theta_and_its_likelihood(d: int) -> None:
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    from gcs_bridge.tables_gp_fast import fitted_log_marginal_likelihood, keep_theta
+
+    x, y = _data(d=d)
+    sub = make_gp(4.0, 80.0, 0, 0, "matern15").fit(x[:60], y[:60])
+    ref = GaussianProcessRegressor(sub.kernel_, normalize_y=True, optimizer=None).fit(x, y)
+    gp = GaussianProcessRegressor(sub.kernel_, normalize_y=True, optimizer=keep_theta).fit(x, y)
+    assert np.array_equal(gp.kernel_.theta, sub.kernel_.theta)
+    assert np.array_equal(gp.L_, ref.L_) and np.array_equal(gp.alpha_, ref.alpha_)
+    assert fitted_log_marginal_likelihood(gp) == pytest.approx(
+        ref.log_marginal_likelihood_value_, rel=1e-12)
