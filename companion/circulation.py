@@ -13,15 +13,16 @@ opposite ways cannot keep 180 degrees apart, which defeats the relay.
   LVFG's direction) with a still centre, -1 clockwise, fading to 0 at the centre (where
   the direction means nothing) and bounded far away. The course flown at the nominal
   speed v0, not the velocity: with the true speed the optimiser can dodge the term by
-  slowing down, which in SITL (PX4, Case 1) made recoveries swing 80 m wide at 10 m/s
-  while the orbit drove away; without the centre's motion a UAV that follows the convoy
-  past the centre looks wrong-way (measured: more false recoveries in Case 2).
-  Written once for floats and CasADi symbols.
+  slowing down (seen in SITL, PX4 Case 1: 10 m/s and 128 m from the centre while the orbit
+  drove away); without the centre's motion a UAV that follows the convoy past the centre
+  looks wrong-way. Written once for floats and CasADi symbols.
 - :func:`circulation_shortfall` is the smooth hinge ``(sqrt(a^2 + eps^2) - a) / 2``
   (about max(0, -a)): ~0 the right way round, ~1 circling the wrong way, a gradient
   everywhere for the SQP. The NMPC adds ``q_circ * shortfall^2 / 2`` per stage, but only
   while recovering: always on, it also fights the radius term whenever the desired orbit
   jumps past the UAV (measured in docs/results.md).
+- The recovery is off by default (``params.nmpc.q_circ = 0``): measured, it brings
+  wrong-way UAVs round but does not make Table II better (docs/results.md).
 - :class:`CirculationMonitor` decides when: ``a < -wrong_way_ratio`` for ``wrong_way_s``
   seconds of state stamps starts a recovery; ``a > +wrong_way_ratio`` for ``wrong_way_s``
   ends it. A gap in the stamps (the law was not stepped) restarts the timing.
