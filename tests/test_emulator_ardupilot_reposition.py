@@ -116,3 +116,17 @@ def test_reposition_from_another_mode_enters_guided_and_resets_its_targets(air: 
     air.pump(10.0)
     assert air.mode() == GUIDED
     assert abs(air.airspeed() - 20.0) < 1.5  # Mode::enter(): back to AIRSPEED_CRUISE
+
+
+def test_set_mode_guided_while_in_guided_keeps_the_targets(air: Link) -> None:
+    """Plane::set_mode returns at once when already in the mode: an operator (or a second
+    GCS) asking for GUIDED again must not drop the companion's speed target and override."""
+    assert air.mode() == GUIDED
+    assert air.int_(mav.MAV_CMD_GUIDED_CHANGE_SPEED, 0, 27, 0) == A
+    air.attitude(30.0)
+    air.pump(0.5)
+    assert air.set_mode(GUIDED) == A
+    air.pump(1.0)
+    assert air.roll_deg() > 25.0  # the override still holds
+    air.pump(6.0)
+    assert air.airspeed() > 25.0  # still the CHANGE_SPEED target, not AIRSPEED_CRUISE 20

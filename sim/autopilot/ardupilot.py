@@ -135,8 +135,9 @@ class ArduPlane:
             return FAILED
         if mode != v.mode:
             v.set_mode(mode)
-        elif mode == GUIDED:
-            v.set_mode(mode)  # re-entering GUIDED resets it too
+        # else nothing: Plane::set_mode (ArduPlane/system.cpp) returns true at once when
+        # already in the mode ("don't switch modes if we are already in the correct mode"),
+        # so asking for GUIDED in GUIDED keeps every guided target and override
         return ACCEPTED
 
     # --- incoming -------------------------------------------------------------------------------
