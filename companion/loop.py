@@ -317,21 +317,25 @@ class Companion:
         elif far < 0.25 * self.approach_m:
             self.approaching = False
         laws = (self.fallback,) if self.approaching else (self.guidance, self.fallback)
+        why = ""  # why the law before the one that flies did not (for the tick log)
         for g in laws:
             try:
                 out = g.step(inp)
             except Exception as exc:  # a broken solver must not crash the loop: next law
                 self.counters.guidance_errors += 1
                 log.warning("guidance %s raised %s: %s", g.name, exc.__class__.__name__, exc)
+                why = f"{g.name} raised {exc.__class__.__name__}"
                 continue
             if out.status == GuidanceStatus.SUBOPTIMAL and not self.accept_suboptimal \
                     and g is not self.fallback:
                 self.counters.guidance_status["suboptimal_rejected"] = \
                     self.counters.guidance_status.get("suboptimal_rejected", 0) + 1
+                why = f"{g.name} suboptimal, rejected"
                 continue  # an iterate stopped at max_iter: LVFG flies this tick
             if g is self.fallback and out.status == GuidanceStatus.OK and not self.approaching:
+                detail = "; ".join(x for x in (why, "LVFG", out.detail) if x)
                 out = GuidanceOutput(out.plan, out.command, GuidanceStatus.FALLBACK_LVFG,
-                                     out.solve_time_s, out.iterations, out.cost, out.detail)
+                                     out.solve_time_s, out.iterations, out.cost, detail)
             k = out.status.value
             self.counters.guidance_status[k] = self.counters.guidance_status.get(k, 0) + 1
             return out
@@ -452,6 +456,8 @@ class Companion:
             rec["guidance"] = "approach" if self.approaching else out.status.value
             rec["plan"] = [[round(float(v), 1) for v in row] for row in out.plan.positions()]
             rec["solve_ms"] = round(out.solve_time_s * 1e3, 2)
+            if out.detail:  # e.g. the fallback's reason, "wrong-way recovery"
+                rec["detail"] = out.detail
         if sent:
             rec["sent"] = [{"kind": s.kind, **{k: round(v, 4) for k, v in s.values.items()},
                             **({"clamped": list(s.clamped)} if s.clamped else {})} for s in sent]

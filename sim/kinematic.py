@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -204,9 +204,8 @@ def run_closed_loop(
     counters = []
     for g in guidances:
         c = g.counters
-        counters.append({k: int(getattr(c, k)) for k in (
-            "ticks", "ok", "suboptimal", "failed", "late", "fallback_shift", "fallback_lvfg",
-            "no_orbit", "orbit_filled")})
+        counters.append({f.name: int(getattr(c, f.name)) for f in fields(c)
+                         if f.name != "solve_time_s"})
     return SimResult(
         t_s=t_arr,
         convoy_xy_m=route.at(t_arr),

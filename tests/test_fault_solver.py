@@ -82,6 +82,8 @@ def test_forced_failure_falls_back_in_the_same_tick(params, nmpc_and_timer):
     assert status == GuidanceStatus.FALLBACK_LVFG and sent == 1  # commanded that very tick
     assert state == State.DEGRADED and "solver_fallback" in reasons
     assert lines[FAIL_AT]["guidance"] == "fallback_lvfg" and lines[FAIL_AT]["sent"]
+    assert "LVFG" in lines[FAIL_AT]["detail"]  # the tick log says why (the fallback's reason)
+    assert lines[FAIL_AT - 1]["detail"].startswith("kkt")  # and how well the NMPC converged
     before, after = rows[FAIL_AT - 1], rows[FAIL_AT + 1]
     assert before[0] == State.ENGAGED and after[0] == State.ENGAGED  # back on the NMPC
     assert after[2] in (GuidanceStatus.OK, GuidanceStatus.SUBOPTIMAL)
