@@ -15,17 +15,25 @@ whether the lower of the two orbits is truly feasible from the other position 25
 and whether that position's own Eq. 4 centre at the lower height is; plus the distance
 from the convoy to the nearest facade and whether the tallest building within range
 changed (the ``h_build_max + eps2`` floor stepping).
+
+Last, what a nearest-node table could score at best: the exact orbit of the nearest node
+of a 1, 0.5 and 0.25 m grid against the exact orbit at the position (1000 positions, the
+tables benchmark's seed 7); and, if the tables benchmark's table exists, a hybrid: that
+table's GP mean, but the exact orbit of the nearest 0.5 m node within 3 or 5 m of a facade.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 SEED_POS, SEED_DIR = 5, 6
+#: the table ``python -m sim.bench tables`` leaves behind (the hybrid rows need it)
+TABLE = Path("build/bench/tables_default.tbl")
 
 
 def _with_steps(params: Any, az_deg: float, dh_m: float) -> Any:
@@ -111,6 +119,65 @@ def _worst(umap: Any, params: Any, a: Any, b: Any, q: Any, q2: Any, ok: Any,
             "within_3m_of_facade": near_wall}
 
 
+def _nearest_node_floor(umap: Any, params: Any, q: Any, steps: tuple[float, ...]) -> dict[str, Any]:
+    """RMSE of the exact orbit of the nearest node of a ``step`` grid against the exact
+    orbit at the position: what a nearest-node table holding *exact* values would score."""
+    from gcs_bridge.orbit import desired_orbits
+
+    ex = desired_orbits(umap, q, params, workers=2)
+    out = {}
+    for step in steps:
+        s = np.rint(q / step) * step
+        sn = desired_orbits(umap, s, params, workers=2, allow_outside=True)
+        ok = ex.ok & sn.ok
+        dh = sn.height_m[ok] - ex.height_m[ok]
+        dc = np.linalg.norm(sn.centre_xy_m[ok] - s[ok] + q[ok] - ex.centre_xy_m[ok], axis=1)
+        out[f"{step:g}"] = {"height_rmse_m": float(np.sqrt(np.mean(dh**2))),
+                            "centre_rmse_m": float(np.sqrt(np.mean(dc**2))), "n": int(ok.sum())}
+    return out
+
+
+def _hybrid(umap: Any, params: Any, table_path: Any, n: int, bands: tuple[float, ...]) -> dict[str, Any]:
+    """On the tables benchmark's held-out set (seed 7): the height RMSE if the table held
+    the exact orbit of the nearest 0.5 m node within ``band`` of a facade and its GP mean
+    elsewhere, and how many 0.5 m street cells that would be (the exact orbits to compute)."""
+    import shapely
+
+    from companion.orbit_table import OrbitTable
+    from gcs_bridge.orbit import desired_orbits
+    from gcs_bridge.tables_check import circle_feasible, held_out_positions
+
+    walls = shapely.union_all([bd.polygon.boundary for bd in umap.buildings])
+    with OrbitTable.load(table_path, umap.map_hash) as t:
+        q = held_out_positions(umap, t.bounds_m, n, 7)
+        look = t.lookup(q)
+        rec, _, _ = t.lookup_raw(q)
+        bx0, by0, bx1, by1 = t.bounds_m
+    ex = desired_orbits(umap, q, params, workers=2)
+    wd = shapely.distance(walls, shapely.points(q))
+    s = np.rint(q / 0.5) * 0.5
+    sn = desired_orbits(umap, s, params, workers=2, allow_outside=True)
+    gx, gy = np.meshgrid(np.arange(bx0, bx1 + 1e-9, 0.5), np.arange(by0, by1 + 1e-9, 0.5))
+    cells = np.column_stack([gx.ravel(), gy.ravel()])
+    cells = cells[np.asarray(umap.building_at(cells)) < 0]
+    cell_pts = shapely.points(cells)
+    shapely.prepare(walls)  # dwithin on the prepared facades: ~150x faster than distance
+    out: dict[str, Any] = {}
+    for band in bands:
+        near = wd < band
+        h = np.where(near & sn.ok, sn.height_m, rec[:, 2])
+        ok = look.valid & ex.ok & (~near | sn.ok)
+        idx = np.flatnonzero(near & sn.ok & ex.ok)
+        feas, _ = circle_feasible(umap, params, q[idx], sn.centre_xy_m[idx] - s[idx] + q[idx],
+                                  sn.height_m[idx])
+        out[f"{band:g}"] = {
+            "height_rmse_m": float(np.sqrt(np.mean((h[ok] - ex.height_m[ok]) ** 2))),
+            "positions_near": int(near.sum()),
+            "cells_0p5m": int(shapely.dwithin(walls, cell_pts, band).sum()),
+            "near_truly_feasible_uninflated": float(feas.mean()) if len(idx) else float("nan")}
+    return out
+
+
 def run(quick: bool) -> dict[str, Any]:
     from companion.params import load_default_params
     from gcs_bridge.tables_check import held_out_positions
@@ -152,4 +219,19 @@ def run(quick: bool) -> dict[str, Any]:
         [f"worst {k}: convoy within 3 m of a facade / tallest building in range changed",
          f"{worst['within_3m_of_facade']} / {worst['floor_steps']}", ""],
     ]
-    return {"table": rows, "sweep": sweep, "worst": worst, "positions": n}
+    floor = _nearest_node_floor(umap, p0, held_out_positions(umap, (bx0, by0, bx1, by1),
+                                                              300 if quick else 1000, 7),
+                                (1.0, 0.5, 0.25))
+    for step, f in floor.items():
+        rows.append([f"exact orbit of the nearest {step} m node (seed 7): height / centre RMSE",
+                     f"{f['height_rmse_m']:.2f} / {f['centre_rmse_m']:.2f}", "m"])
+    hybrid: dict[str, Any] = {}
+    if TABLE.is_file() and not quick:  # the tables benchmark's table, if it has run
+        hybrid = _hybrid(umap, p0, TABLE, 1000, (3.0, 5.0))
+        for band, hb in hybrid.items():
+            rows.append([f"table + exact 0.5 m node orbits within {band} m of a facade: height "
+                         "RMSE / 0.5 m cells to compute / their orbits truly feasible uninflated",
+                         f"{hb['height_rmse_m']:.2f} / {hb['cells_0p5m']} / "
+                         f"{hb['near_truly_feasible_uninflated']:.3f}", "m / - / -"])
+    return {"table": rows, "sweep": sweep, "worst": worst, "positions": n,
+            "nearest_node_floor": floor, "hybrid": hybrid}
