@@ -101,9 +101,18 @@ class TableError(ValueError):
     """An orbit table file is unreadable, damaged, of another version or for another map."""
 
 
+#: ``[tables]`` keys that take part in the hash only when ``exact_band_m`` > 0 (off, the
+#: table is the same as before they existed, and so is its hash)
+_BAND_KEYS = ("exact_band_m", "exact_step_m")
+
+
 def table_params_hash(params: Any) -> str:
     """The hash of the parameter sections a table depends on (``companion.params.Params``)."""
-    return str(params.hash(*TABLE_PARAM_SECTIONS))
+    d = params.section_dict(*TABLE_PARAM_SECTIONS)
+    t = d.get("tables")
+    if isinstance(t, dict) and not t.get("exact_band_m", 0):
+        d["tables"] = {k: v for k, v in t.items() if k not in _BAND_KEYS}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass(frozen=True, slots=True)

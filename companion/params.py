@@ -52,6 +52,8 @@ class TableParams:
     tile_size_m: float
     tile_overlap_m: float
     height_inflate_std: float
+    exact_band_m: float  # > 0: exact orbits within this of a facade (docs/tables.md)
+    exact_step_m: float  # the table's step when exact_band_m > 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,6 +170,8 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("orbit", "h_min_m"): (_non_negative, ">= 0"),
     ("tables", "tile_overlap_m"): (_non_negative, ">= 0"),
     ("tables", "height_inflate_std"): (_non_negative, ">= 0"),
+    ("tables", "exact_band_m"): (_non_negative, ">= 0 (0 = off)"),
+    ("tables", "exact_step_m"): (lambda v: v > 0, "> 0"),
     ("nmpc", "p_r"): (_non_negative, ">= 0"),
     ("nmpc", "p_d"): (_non_negative, ">= 0"),
     ("nmpc", "p_h"): (_non_negative, ">= 0"),

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from companion.orbit_table import GridSpec, table_params_hash, write_table
 from companion.params import Params
+from gcs_bridge.tables_band import STD_MODES, exact_band_layer, subdivision
 from gcs_bridge.tables_gp import (
     KERNEL_CENTRE,
     KERNEL_HEIGHT,
@@ -249,6 +250,7 @@ def build_from_function(
     kernel_height: str = KERNEL_HEIGHT,
     kernel_centre: str = KERNEL_CENTRE,
     noise_floor: float = 1e-6,
+    band_std: str = "max",
 ) -> BuildReport:
     """Build a table for the convoy area ``bounds`` from any exact-orbit function."""
     tp = params.tables
@@ -262,6 +264,13 @@ def build_from_function(
     for kind in (kernel_height, kernel_centre):
         if kind not in KERNELS:
             raise TablesError(f"unknown GP kernel {kind!r} (one of {', '.join(KERNELS)})")
+    if band_std not in STD_MODES:
+        raise TablesError(f"unknown band std {band_std!r} (one of {', '.join(STD_MODES)})")
+    if tp.exact_band_m > 0:
+        try:
+            subdivision(tp.grid_step_m, tp.exact_step_m)
+        except ValueError as exc:
+            raise TablesError(f"[tables] exact band: {exc}") from exc
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     inside = inside_fn or (lambda p: np.zeros(len(p), dtype=bool))
@@ -357,6 +366,16 @@ def build_from_function(
     off = swo / wsafe[:, None]
     h = np.clip(h, params.orbit.h_min_m, params.orbit.h_max_m)
     shape = (grid.ny, grid.nx)
+    h2, std2, off2, valid2 = (h.reshape(shape), std.reshape(shape), off.reshape(*shape, 2),
+                              valid.reshape(shape))
+    band_info: dict[str, Any] | None = None
+    if tp.exact_band_m > 0:  # exact orbits near facades on a finer grid (tables_band)
+        t4 = time.perf_counter()
+        grid, (h2, std2, off2, valid2), band_info = _exact_band(
+            orbit_fn, inside, params, grid, x0, y0, x1, y1, h2, std2, off2, valid2, progress,
+            band_std)
+        timings["exact_band"] = time.perf_counter() - t4
+        t3 = time.perf_counter()
     gp_info = {
         "kernel": f"ConstantKernel * {_KERNEL_NAMES[kernel_height]} + WhiteKernel for the "
                   f"height, ConstantKernel * {_KERNEL_NAMES[kernel_centre]} + WhiteKernel for the "
@@ -372,10 +391,11 @@ def build_from_function(
         "blend": "smoothstep partition of unity; std = mixture std",
         "tiles": hyper,
     }
+    if band_info is not None:
+        gp_info["exact_band"] = band_info
     path = write_table(
         out, grid=grid,
-        centre_offset_m=off.reshape(*shape, 2), height_m=h.reshape(shape),
-        height_std_m=std.reshape(shape), valid=valid.reshape(shape),
+        centre_offset_m=off2, height_m=h2, height_std_m=std2, valid=valid2,
         map_hash=map_hash, params_hash=table_params_hash(params),
         height_inflate_std=tp.height_inflate_std, gp=gp_info,
         meta={"area_m": [x0, y0, x1, y1], "n_train": int(len(train_xy)),
@@ -386,10 +406,30 @@ def build_from_function(
     timings["write"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t_start
     return BuildReport(
-        path=path, n_train=len(train_xy), n_train_ok=int(t_ok.sum()), n_cells=n_cells,
-        n_valid=int(valid.sum()), n_tiles=len(tiles), tiles_failed=failed, timings_s=timings,
+        path=path, n_train=len(train_xy), n_train_ok=int(t_ok.sum()),
+        n_cells=int(valid2.size), n_valid=int(valid2.sum()), n_tiles=len(tiles), tiles_failed=failed, timings_s=timings,
         executor=f"dask {dask}" if dask else (f"pool x{workers}" if workers > 1 else "in-process"),
     )
+
+
+def _exact_band(orbit_fn: OrbitFn, inside: InsideFn, params: Params, grid: GridSpec,
+                x0: float, y0: float, x1: float, y1: float, h: FloatArray, std: FloatArray,
+                off: FloatArray, valid: BoolArray, progress: bool, band_std: str,
+                ) -> tuple[GridSpec, tuple[FloatArray, FloatArray, FloatArray, BoolArray],
+                           dict[str, Any]]:
+    """The fine grid of ``[tables] exact_step_m`` with exact orbits within ``exact_band_m``
+    of a facade and the GP elsewhere (``gcs_bridge.tables_band``)."""
+    tp = params.tables
+    fine = GridSpec(x0, y0, tp.exact_step_m, len(axis_nodes(x0, x1, tp.exact_step_m)),
+                    len(axis_nodes(y0, y1, tp.exact_step_m)))
+    layer = exact_band_layer(
+        orbit_fn, inside, exact_orbits_chunked, x0=x0, y0=y0, grid_step_m=tp.grid_step_m,
+        exact_step_m=tp.exact_step_m, band_m=tp.exact_band_m, nxf=fine.nx, nyf=fine.ny,
+        height_m=h, height_std_m=std, centre_offset_m=off, valid=valid,
+        h_min_m=params.orbit.h_min_m, h_max_m=params.orbit.h_max_m, progress=progress,
+        std_mode=band_std)
+    return fine, (layer.height_m, layer.height_std_m, layer.centre_offset_m, layer.valid), \
+        layer.info
 
 
 def map_orbit_fn(umap: Any, params: Params, workers: int = 1) -> OrbitFn:
@@ -417,6 +457,7 @@ def build_table(
     kernel_height: str = KERNEL_HEIGHT,
     kernel_centre: str = KERNEL_CENTRE,
     noise_floor: float = 1e-6,
+    band_std: str = "max",
 ) -> BuildReport:
     """Build the orbit table of ``umap`` (``gcs_bridge.urban.UrbanMap``) over its bounds or
     over the sub-``area`` (x0, y0, x1, y1) of it."""
@@ -434,7 +475,7 @@ def build_table(
         inside_fn=lambda p: np.asarray(umap.building_at(p) >= 0),
         workers=workers, dask=dask, progress=progress, restarts=restarts,
         hyper_subset=hyper_subset, kernel_height=kernel_height, kernel_centre=kernel_centre,
-        noise_floor=noise_floor, meta=_map_meta(umap),
+        noise_floor=noise_floor, band_std=band_std, meta=_map_meta(umap),
     )
 
 
