@@ -24,6 +24,7 @@ import multiprocessing
 import sys
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from numpy.typing import NDArray
 
 from companion.orbit_table import GridSpec, table_params_hash, write_table
 from companion.params import Params
-from gcs_bridge.tables_band import STD_MODES, exact_band_layer, subdivision
+from gcs_bridge.tables_band import STD_MODES, BandPlan, finish_band, plan_band, subdivision
 from gcs_bridge.tables_gp import (
     KERNEL_CENTRE,
     KERNEL_HEIGHT,
@@ -304,6 +305,22 @@ def build_from_function(
     cand[cand] = ~np.asarray(inside(cell_xy[cand]), dtype=bool)
     timings["grid"] = time.perf_counter() - t1
 
+    # 2b. the exact band (tables_band): its cells are known now, so their exact orbits run
+    # on a thread alongside the GP tiles (the numba kernels release the GIL; the pool's
+    # processes leave part of the 2 cores idle at the tiles' stragglers)
+    band_pool, band_fut = None, None
+    if tp.exact_band_m > 0:
+        fine = _fine_grid(x0, y0, x1, y1, tp.exact_step_m)
+
+        def band_work() -> tuple[BandPlan, ExactOrbits]:
+            plan = plan_band(inside, x0=x0, y0=y0, grid_step_m=tp.grid_step_m,
+                             exact_step_m=tp.exact_step_m, band_m=tp.exact_band_m,
+                             nxf=fine.nx, nyf=fine.ny, candidate=cand.reshape(grid.ny, grid.nx))
+            return plan, exact_orbits_chunked(orbit_fn, plan.xy_m, False)
+
+        band_pool = ThreadPoolExecutor(1, thread_name_prefix="exact-band")
+        band_fut = band_pool.submit(band_work)
+
     # 3. tiles
     t2 = time.perf_counter()
     tiles = tile_layout((x0, y0, x1, y1), tp.tile_size_m, tp.tile_overlap_m)
@@ -334,28 +351,12 @@ def build_from_function(
     swo = np.zeros((n_cells, 2))
     hyper: list[dict[str, Any]] = []
     failed: list[str] = []
-    pending: dict[int, TileResult] = {}
-    nxt = 0
-    with _progress(len(tasks), "GP tiles", progress) as bar:
-        for res in _run_tiles(tasks, workers, dask, dask_timeout_s):
-            pending[res.index] = res
-            bar.update(1)
-            while nxt in pending:
-                r = pending.pop(nxt)
-                tg, cin = tiles[nxt], cells_of[nxt]
-                info = {"tile": nxt, "bounds_m": [tg.x0, tg.y0, tg.x1, tg.y1],
-                        "fit_s": round(r.fit_s, 3), **r.hyper}
-                if r.ok:
-                    w = blend_weight(tg, cell_xy[cin])
-                    sw[cin] += w
-                    swh[cin] += w * r.height_m
-                    sw2[cin] += w * (r.height_std_m ** 2 + r.height_m ** 2)
-                    swo[cin] += w[:, None] * r.offset_m
-                elif len(cin):
-                    failed.append(f"tile {nxt}: {r.reason}")
-                    info["skipped"] = r.reason
-                hyper.append(info)
-                nxt += 1
+    try:
+        _fit_and_blend(tasks, tiles, cells_of, cell_xy, workers, dask, dask_timeout_s, progress,
+                       (sw, swh, sw2, swo), hyper, failed)
+    finally:
+        if band_pool is not None:
+            band_pool.shutdown(wait=False, cancel_futures=True)
     timings["gp"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
@@ -369,12 +370,19 @@ def build_from_function(
     h2, std2, off2, valid2 = (h.reshape(shape), std.reshape(shape), off.reshape(*shape, 2),
                               valid.reshape(shape))
     band_info: dict[str, Any] | None = None
-    if tp.exact_band_m > 0:  # exact orbits near facades on a finer grid (tables_band)
+    if band_fut is not None:  # exact orbits near facades (tables_band)
         t4 = time.perf_counter()
-        grid, (h2, std2, off2, valid2), band_info = _exact_band(
-            orbit_fn, inside, params, grid, x0, y0, x1, y1, h2, std2, off2, valid2, progress,
-            band_std)
-        timings["exact_band"] = time.perf_counter() - t4
+        plan, band_exact = band_fut.result()
+        layer = finish_band(
+            plan, band_exact, grid_step_m=tp.grid_step_m, exact_step_m=tp.exact_step_m,
+            band_m=tp.exact_band_m, height_m=h2, height_std_m=std2, centre_offset_m=off2,
+            valid=valid2, h_min_m=params.orbit.h_min_m, h_max_m=params.orbit.h_max_m,
+            std_mode=band_std)
+        grid = _fine_grid(x0, y0, x1, y1, tp.exact_step_m)
+        h2, std2, off2, valid2 = layer.height_m, layer.height_std_m, layer.centre_offset_m, \
+            layer.valid
+        band_info = layer.info
+        timings["exact_band_after_gp"] = time.perf_counter() - t4
         t3 = time.perf_counter()
     gp_info = {
         "kernel": f"ConstantKernel * {_KERNEL_NAMES[kernel_height]} + WhiteKernel for the "
@@ -412,24 +420,40 @@ def build_from_function(
     )
 
 
-def _exact_band(orbit_fn: OrbitFn, inside: InsideFn, params: Params, grid: GridSpec,
-                x0: float, y0: float, x1: float, y1: float, h: FloatArray, std: FloatArray,
-                off: FloatArray, valid: BoolArray, progress: bool, band_std: str,
-                ) -> tuple[GridSpec, tuple[FloatArray, FloatArray, FloatArray, BoolArray],
-                           dict[str, Any]]:
-    """The fine grid of ``[tables] exact_step_m`` with exact orbits within ``exact_band_m``
-    of a facade and the GP elsewhere (``gcs_bridge.tables_band``)."""
-    tp = params.tables
-    fine = GridSpec(x0, y0, tp.exact_step_m, len(axis_nodes(x0, x1, tp.exact_step_m)),
-                    len(axis_nodes(y0, y1, tp.exact_step_m)))
-    layer = exact_band_layer(
-        orbit_fn, inside, exact_orbits_chunked, x0=x0, y0=y0, grid_step_m=tp.grid_step_m,
-        exact_step_m=tp.exact_step_m, band_m=tp.exact_band_m, nxf=fine.nx, nyf=fine.ny,
-        height_m=h, height_std_m=std, centre_offset_m=off, valid=valid,
-        h_min_m=params.orbit.h_min_m, h_max_m=params.orbit.h_max_m, progress=progress,
-        std_mode=band_std)
-    return fine, (layer.height_m, layer.height_std_m, layer.centre_offset_m, layer.valid), \
-        layer.info
+def _fine_grid(x0: float, y0: float, x1: float, y1: float, step: float) -> GridSpec:
+    return GridSpec(x0, y0, step, len(axis_nodes(x0, x1, step)), len(axis_nodes(y0, y1, step)))
+
+
+def _fit_and_blend(tasks: list[TileTask], tiles: list[TileGeom],
+                   cells_of: list[NDArray[np.intp]], cell_xy: FloatArray, workers: int,
+                   dask: str | None, dask_timeout_s: float, progress: bool,
+                   acc: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+                   hyper: list[dict[str, Any]], failed: list[str]) -> None:
+    """Run the tiles and blend their results into ``acc`` (sum of weights, of weighted
+    means, of weighted second moments, of weighted offsets) in tile order."""
+    sw, swh, sw2, swo = acc
+    pending: dict[int, TileResult] = {}
+    nxt = 0
+    with _progress(len(tasks), "GP tiles", progress) as bar:
+        for res in _run_tiles(tasks, workers, dask, dask_timeout_s):
+            pending[res.index] = res
+            bar.update(1)
+            while nxt in pending:
+                r = pending.pop(nxt)
+                tg, cin = tiles[nxt], cells_of[nxt]
+                info = {"tile": nxt, "bounds_m": [tg.x0, tg.y0, tg.x1, tg.y1],
+                        "fit_s": round(r.fit_s, 3), **r.hyper}
+                if r.ok:
+                    w = blend_weight(tg, cell_xy[cin])
+                    sw[cin] += w
+                    swh[cin] += w * r.height_m
+                    sw2[cin] += w * (r.height_std_m ** 2 + r.height_m ** 2)
+                    swo[cin] += w[:, None] * r.offset_m
+                elif len(cin):
+                    failed.append(f"tile {nxt}: {r.reason}")
+                    info["skipped"] = r.reason
+                hyper.append(info)
+                nxt += 1
 
 
 def map_orbit_fn(umap: Any, params: Params, workers: int = 1) -> OrbitFn:

@@ -127,39 +127,63 @@ def local_spread(h: FloatArray, valid: BoolArray, mode: str) -> FloatArray:
     return np.asarray(np.sqrt(acc / np.maximum(cnt, 1.0)))
 
 
-def exact_band_layer(
-    orbit_fn: Any, inside_fn: Any, exact_fn: Any, *,
-    x0: float, y0: float, grid_step_m: float, exact_step_m: float, band_m: float,
-    nxf: int, nyf: int, height_m: FloatArray, height_std_m: FloatArray,
-    centre_offset_m: FloatArray, valid: BoolArray, h_min_m: float, h_max_m: float,
-    progress: bool, std_mode: str = "max",
-) -> FineLayer:
-    """The fine table: GP arrays on the ``grid_step_m`` grid (ny, nx[, 2]) interpolated onto
-    the ``exact_step_m`` grid, exact orbits (``exact_fn(orbit_fn, xy, progress)`` ->
-    ``ExactOrbits``) in the cells within ``band_m`` of a facade."""
+@dataclass(frozen=True, slots=True)
+class BandPlan:
+    """The fine grid's facade distances and the band cells whose exact orbits are needed."""
+
+    dist_m: FloatArray  # (nyf, nxf)
+    inside: BoolArray  # (nyf, nxf)
+    iy: NDArray[np.intp]
+    jx: NDArray[np.intp]
+    xy_m: FloatArray  # (n, 2) the band cells' positions
+    r: int  # fine cells per GP cell along an axis
+
+
+def _nearest(nf: int, n: int, r: int) -> NDArray[np.intp]:
+    return np.minimum((np.arange(nf) + r // 2) // r, n - 1)
+
+
+def plan_band(inside_fn: Any, *, x0: float, y0: float, grid_step_m: float,
+              exact_step_m: float, band_m: float, nxf: int, nyf: int,
+              candidate: BoolArray) -> BandPlan:
+    """Which fine cells get an exact orbit: outside buildings, within ``band_m`` of a
+    facade, and whose nearest GP cell is a candidate (``candidate`` (ny, nx): its training
+    node has an orbit). Known before the GP tiles run, so the orbits can run alongside."""
+    r = subdivision(grid_step_m, exact_step_m)
+    ny, nx = candidate.shape
+    dist, inside = facade_distance(inside_fn, x0, y0, exact_step_m, nxf, nyf, band_m)
+    band = candidate[np.ix_(_nearest(nyf, ny, r), _nearest(nxf, nx, r))] & ~inside
+    band &= dist < band_m
+    iy, jx = np.nonzero(band)
+    xy = np.column_stack([x0 + exact_step_m * jx, y0 + exact_step_m * iy])
+    return BandPlan(dist, inside, iy, jx, xy, r)
+
+
+def finish_band(plan: BandPlan, ex: Any, *, grid_step_m: float, exact_step_m: float,
+                band_m: float, height_m: FloatArray, height_std_m: FloatArray,
+                centre_offset_m: FloatArray, valid: BoolArray, h_min_m: float,
+                h_max_m: float, std_mode: str = "max") -> FineLayer:
+    """The fine table from the GP arrays on the ``grid_step_m`` grid (ny, nx[, 2]),
+    interpolated, and the exact orbits ``ex`` (``ExactOrbits`` of ``plan.xy_m``)."""
     if std_mode not in STD_MODES:
         raise ValueError(f"unknown band std mode {std_mode!r} (one of {', '.join(STD_MODES)})")
-    r = subdivision(grid_step_m, exact_step_m)
+    r = plan.r
     ny, nx = valid.shape
-    dist, inside = facade_distance(inside_fn, x0, y0, exact_step_m, nxf, nyf, band_m)
-    # validity: the nearest GP cell's (its training node has an orbit) and not in a building
-    ni = np.minimum((np.arange(nyf) + r // 2) // r, ny - 1)
-    nj = np.minimum((np.arange(nxf) + r // 2) // r, nx - 1)
-    valid_f = valid[np.ix_(ni, nj)] & ~inside
+    nyf, nxf = plan.inside.shape
+    # validity: the nearest GP cell's (its training node has an orbit, a tile covered it)
+    valid_f = valid[np.ix_(_nearest(nyf, ny, r), _nearest(nxf, nx, r))] & ~plan.inside
     h = upsample(height_m, valid, r, nyf, nxf)
     std = upsample(height_std_m, valid, r, nyf, nxf)
     off = upsample(centre_offset_m, valid, r, nyf, nxf)
-    band = valid_f & (dist < band_m)
-    iy, jx = np.nonzero(band)
-    xy = np.column_stack([x0 + exact_step_m * jx, y0 + exact_step_m * iy])
-    ex = exact_fn(orbit_fn, xy, progress)
-    ok = np.asarray(ex.ok, dtype=bool)
+    iy, jx = plan.iy, plan.jx
+    ok = np.asarray(ex.ok, dtype=bool) & valid_f[iy, jx]
     exact = np.zeros((nyf, nxf), dtype=bool)
     exact[iy[ok], jx[ok]] = True
     h[iy[ok], jx[ok]] = np.clip(ex.height_m[ok], h_min_m, h_max_m)
-    off[iy[ok], jx[ok]] = ex.centre_xy_m[ok] - xy[ok]
+    off[iy[ok], jx[ok]] = ex.centre_xy_m[ok] - plan.xy_m[ok]
     # a band cell without an orbit of its own is masked (no orbit there: never made up)
-    valid_f[iy[~ok], jx[~ok]] = False
+    no_orbit = ~np.asarray(ex.ok, dtype=bool)
+    valid_f[iy[no_orbit], jx[no_orbit]] = False
     spread = local_spread(h, valid_f, std_mode)
     std[exact] = spread[exact]
     nan = ~valid_f
@@ -168,10 +192,11 @@ def exact_band_layer(
     off[nan] = np.nan
     info = {
         "band_m": band_m, "step_m": exact_step_m, "gp_step_m": grid_step_m,
-        "n_band_cells": int(band.sum()), "n_exact_ok": int(ok.sum()),
-        "n_band_masked": int((~ok).sum()),
+        "n_band_cells": int(len(iy)), "n_exact_ok": int(ok.sum()),
+        "n_band_masked": int(no_orbit.sum()),
         "std": f"{std_mode} |height difference| to the valid 3 x 3 neighbours (exact cells)",
         "outside_band": "GP prediction of the gp_step_m grid, bilinear over valid nodes",
         "facade_distance": "EDT of the building raster on the fine grid minus half a step",
     }
     return FineLayer(h, std, off, valid_f, info)
+
