@@ -15,6 +15,10 @@ The pipeline (Section III.C of the paper; ``docs/tables.md``):
 4. Blending at the seams: partition-of-unity weights (smoothstep ramps across each overlap),
    mean = weighted mean, variance = the mixture variance (so seam disagreement shows as std).
    Results are combined in tile order, so every executor gives the same table.
+5. With ``[tables] exact_band_m`` > 0 (``gcs_bridge.tables_band``): the table is written on
+   the ``exact_step_m`` grid, holding the exact orbit of every cell within the band of a
+   facade (computed on a thread while the tiles run; std = the local spread of the exact
+   orbits) and the GP, interpolated bilinearly, elsewhere.
 """
 
 from __future__ import annotations

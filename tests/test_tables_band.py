@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -178,10 +179,10 @@ def test_params_refuse_a_negative_band(tmp_path):
 
     text = default_params_path().read_text()
     bad = tmp_path / "p.toml"
-    bad.write_text(text.replace("exact_band_m = 0.0", "exact_band_m = -1.0"))
+    bad.write_text(re.sub(r"(?m)^exact_band_m = \S+", "exact_band_m = -1.0", text))
     with pytest.raises(ParamsError, match="exact_band_m"):
         load_params(bad)
-    bad.write_text(text.replace("exact_step_m = 0.5", "exact_step_m = 0.0"))
+    bad.write_text(re.sub(r"(?m)^exact_step_m = \S+", "exact_step_m = 0.0", text))
     with pytest.raises(ParamsError, match="exact_step_m"):
         load_params(bad)
 
