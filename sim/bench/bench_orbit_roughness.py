@@ -178,6 +178,13 @@ def _hybrid(umap: Any, params: Any, table_path: Any, n: int, bands: tuple[float,
     return out
 
 
+def _has_band(path: Path) -> bool:
+    from companion.orbit_table import OrbitTable
+
+    with OrbitTable.load(path, verify_data=False) as t:
+        return "exact_band" in t.header.get("gp", {})
+
+
 def run(quick: bool) -> dict[str, Any]:
     from companion.params import load_default_params
     from gcs_bridge.tables_check import held_out_positions
@@ -226,7 +233,9 @@ def run(quick: bool) -> dict[str, Any]:
         rows.append([f"exact orbit of the nearest {step} m node (seed 7): height / centre RMSE",
                      f"{f['height_rmse_m']:.2f} / {f['centre_rmse_m']:.2f}", "m"])
     hybrid: dict[str, Any] = {}
-    if TABLE.is_file() and not quick:  # the tables benchmark's table, if it has run
+    if TABLE.is_file() and not quick and not _has_band(TABLE):
+        # the tables benchmark's table, if it has run and is a GP-only one (with
+        # [tables] exact_band_m > 0 it already is the hybrid: docs/tables.md, step 6)
         hybrid = _hybrid(umap, p0, TABLE, 1000, (3.0, 5.0))
         for band, hb in hybrid.items():
             rows.append([f"table + exact 0.5 m node orbits within {band} m of a facade: height "
