@@ -29,6 +29,9 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 STD_MODES = ("max", "rms")
+#: fine cells per building test (``UrbanMap.building_at`` on 2.9 M points at once peaked at
+#: ~700 MB)
+INSIDE_CHUNK = 200_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,8 +95,11 @@ def facade_distance(inside_fn: Any, x0: float, y0: float, step: float, nxf: int,
     xs = x0 + step * np.arange(-pad, nxf + pad)
     ys = y0 + step * np.arange(-pad, nyf + pad)
     gx, gy = np.meshgrid(xs, ys)
-    inside = np.asarray(inside_fn(np.column_stack([gx.ravel(), gy.ravel()])),
-                        dtype=bool).reshape(gx.shape)
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    inside = np.zeros(len(pts), dtype=bool)
+    for a in range(0, len(pts), INSIDE_CHUNK):  # building_at's temporaries stay ~50 MB
+        inside[a : a + INSIDE_CHUNK] = np.asarray(inside_fn(pts[a : a + INSIDE_CHUNK]), dtype=bool)
+    inside = inside.reshape(gx.shape)
     if inside.any():
         dist = np.asarray(ndimage.distance_transform_edt(~inside, sampling=step)) - 0.5 * step
         dist = np.maximum(dist, 0.0)
