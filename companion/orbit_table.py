@@ -110,7 +110,9 @@ def table_params_hash(params: Any) -> str:
     """The hash of the parameter sections a table depends on (``companion.params.Params``)."""
     d = params.section_dict(*TABLE_PARAM_SECTIONS)
     t = d.get("tables")
-    if isinstance(t, dict) and not t.get("exact_band_m", 0):
+    if isinstance(t, dict) and not t.get("exact_jump_m", 0):
+        t = d["tables"] = {k: v for k, v in t.items() if k != "exact_jump_m"}
+    if isinstance(t, dict) and not t.get("exact_band_m", 0) and not t.get("exact_jump_m", 0):
         d["tables"] = {k: v for k, v in t.items() if k not in _BAND_KEYS}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 

@@ -54,6 +54,7 @@ class TableParams:
     height_inflate_std: float
     exact_band_m: float  # > 0: exact orbits within this of a facade (docs/tables.md)
     exact_step_m: float  # the table's step when exact_band_m > 0
+    exact_jump_m: float  # > 0: exact orbits also near training-grid orbit jumps above this
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,6 +173,7 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("tables", "height_inflate_std"): (_non_negative, ">= 0"),
     ("tables", "exact_band_m"): (_non_negative, ">= 0 (0 = off)"),
     ("tables", "exact_step_m"): (lambda v: v > 0, "> 0"),
+    ("tables", "exact_jump_m"): (_non_negative, ">= 0 (0 = off)"),
     ("nmpc", "p_r"): (_non_negative, ">= 0"),
     ("nmpc", "p_d"): (_non_negative, ">= 0"),
     ("nmpc", "p_h"): (_non_negative, ">= 0"),

@@ -18,7 +18,8 @@ The pipeline (Section III.C of the paper; ``docs/tables.md``):
 5. With ``[tables] exact_band_m`` > 0 (``gcs_bridge.tables_band``): the table is written on
    the ``exact_step_m`` grid, holding the exact orbit of every cell within the band of a
    facade (computed on a thread while the tiles run; std = the local spread of the exact
-   orbits) and the GP, interpolated bilinearly, elsewhere.
+   orbits) and the GP, interpolated bilinearly, elsewhere. With ``exact_jump_m`` > 0 the
+   cells next to a training-grid height jump above it join that band (``jump_nodes``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,14 @@ from numpy.typing import NDArray
 
 from companion.orbit_table import GridSpec, table_params_hash, write_table
 from companion.params import Params
-from gcs_bridge.tables_band import STD_MODES, BandPlan, finish_band, plan_band, subdivision
+from gcs_bridge.tables_band import (
+    STD_MODES,
+    BandPlan,
+    finish_band,
+    jump_nodes,
+    plan_band,
+    subdivision,
+)
 from gcs_bridge.tables_gp import (
     KERNEL_CENTRE,
     KERNEL_HEIGHT,
@@ -271,7 +279,8 @@ def build_from_function(
             raise TablesError(f"unknown GP kernel {kind!r} (one of {', '.join(KERNELS)})")
     if band_std not in STD_MODES:
         raise TablesError(f"unknown band std {band_std!r} (one of {', '.join(STD_MODES)})")
-    if tp.exact_band_m > 0:
+    use_band = tp.exact_band_m > 0 or tp.exact_jump_m > 0
+    if use_band:
         try:
             subdivision(tp.grid_step_m, tp.exact_step_m)
         except ValueError as exc:
@@ -313,13 +322,17 @@ def build_from_function(
     # on a thread alongside the GP tiles (the numba kernels release the GIL; the pool's
     # processes leave part of the 2 cores idle at the tiles' stragglers)
     band_pool, band_fut = None, None
-    if tp.exact_band_m > 0:
+    if use_band:
         fine = _fine_grid(x0, y0, x1, y1, tp.exact_step_m)
+        t_shape = (len(tys), len(txs))
+        jump = jump_nodes(t_h.reshape(t_shape), t_off.reshape(*t_shape, 2),
+                          t_ok.reshape(t_shape), tp.exact_jump_m)
 
         def band_work() -> tuple[BandPlan, ExactOrbits]:
             plan = plan_band(inside, x0=x0, y0=y0, grid_step_m=tp.grid_step_m,
                              exact_step_m=tp.exact_step_m, band_m=tp.exact_band_m,
-                             nxf=fine.nx, nyf=fine.ny, candidate=cand.reshape(grid.ny, grid.nx))
+                             nxf=fine.nx, nyf=fine.ny, candidate=cand.reshape(grid.ny, grid.nx),
+                             jump=jump, train_step_m=tp.train_step_m)
             return plan, exact_orbits_chunked(orbit_fn, plan.xy_m, False)
 
         band_pool = ThreadPoolExecutor(1, thread_name_prefix="exact-band")
@@ -386,6 +399,8 @@ def build_from_function(
         h2, std2, off2, valid2 = layer.height_m, layer.height_std_m, layer.centre_offset_m, \
             layer.valid
         band_info = layer.info
+        band_info["jump_m"] = tp.exact_jump_m
+        band_info["n_jump_nodes"] = int(jump.sum())
         timings["exact_band_after_gp"] = time.perf_counter() - t4
         t3 = time.perf_counter()
     gp_info = {

@@ -11,6 +11,10 @@ table's heights: the largest absolute height difference to its valid 3 x 3 neigh
 (``std_mode = "max"``) or their RMS difference (``"rms"``), so that k x std buys the
 height a position between the cell and its neighbours may need.
 
+With ``exact_jump_m`` > 0 the band also takes every fine cell whose nearest 4 m training
+node sits next to an exact-orbit height jump above it (``jump_nodes``): jumps away from
+facades, e.g. the height floor stepping as a tall building enters the range.
+
 Distance to a facade: Euclidean distance transform of the building raster on the fine grid
 (padded by the band, so buildings just outside a sub-area count), minus half a step: the
 distance from the cell centre to the nearest building cell's edge, to within half a step.
@@ -133,6 +137,36 @@ def local_spread(h: FloatArray, valid: BoolArray, mode: str) -> FloatArray:
     return np.asarray(np.sqrt(acc / np.maximum(cnt, 1.0)))
 
 
+def jump_nodes(height_m: FloatArray, offset_m: FloatArray, ok: BoolArray,
+               jump_m: float, dilate: int = 1, centre: bool = False) -> BoolArray:
+    """Training nodes (ny, nx) next to an exact-orbit jump (``[tables] exact_jump_m``): both
+    nodes of every 8-neighbour pair with orbits whose heights (with ``centre``: or centre
+    offsets, Euclidean) differ by more than ``jump_m``, dilated by ``dilate`` nodes so both
+    sides of the jump are covered. All False when ``jump_m`` <= 0. The build uses the
+    height only: with the centre offset too, 10 m marks 2.7 x as many nodes off the facade
+    band (on Delfshaven) and the build took 87 s (``docs/tables.md``)."""
+    from scipy import ndimage
+
+    ny, nx = ok.shape
+    mark = np.zeros((ny, nx), dtype=bool)
+    if jump_m <= 0:
+        return mark
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = (slice(0, ny - di), slice(max(0, -dj), nx - max(0, dj)))
+        b = (slice(di, ny), slice(max(0, dj), nx - max(0, -dj)))
+        both = ok[a] & ok[b]
+        dh = np.abs(np.nan_to_num(height_m[a]) - np.nan_to_num(height_m[b]))
+        do = np.hypot(*np.moveaxis(np.nan_to_num(offset_m[a]) - np.nan_to_num(offset_m[b]),
+                                   -1, 0))
+        j = both & ((dh > jump_m) | (centre & (do > jump_m)))
+        mark[a] |= j
+        mark[b] |= j
+    if dilate > 0:
+        mark = ndimage.binary_dilation(mark, structure=np.ones((3, 3), dtype=bool),
+                                       iterations=dilate)
+    return np.asarray(mark)
+
+
 @dataclass(frozen=True, slots=True)
 class BandPlan:
     """The fine grid's facade distances and the band cells whose exact orbits are needed."""
@@ -151,15 +185,26 @@ def _nearest(nf: int, n: int, r: int) -> NDArray[np.intp]:
 
 def plan_band(inside_fn: Any, *, x0: float, y0: float, grid_step_m: float,
               exact_step_m: float, band_m: float, nxf: int, nyf: int,
-              candidate: BoolArray) -> BandPlan:
+              candidate: BoolArray, jump: BoolArray | None = None,
+              train_step_m: float = 4.0) -> BandPlan:
     """Which fine cells get an exact orbit: outside buildings, within ``band_m`` of a
-    facade, and whose nearest GP cell is a candidate (``candidate`` (ny, nx): its training
-    node has an orbit). Known before the GP tiles run, so the orbits can run alongside."""
+    facade or nearest to a ``jump`` training node (``jump_nodes``, on the
+    ``train_step_m`` grid from (x0, y0)), and whose nearest GP cell is a candidate
+    (``candidate`` (ny, nx): its training node has an orbit). Known before the GP tiles
+    run, so the orbits can run alongside."""
     r = subdivision(grid_step_m, exact_step_m)
     ny, nx = candidate.shape
     dist, inside = facade_distance(inside_fn, x0, y0, exact_step_m, nxf, nyf, band_m)
     band = candidate[np.ix_(_nearest(nyf, ny, r), _nearest(nxf, nx, r))] & ~inside
-    band &= dist < band_m
+    near = dist < band_m
+    if jump is not None and jump.any():
+        nty, ntx = jump.shape
+        ti = np.clip(np.rint(np.arange(nyf) * exact_step_m / train_step_m).astype(np.intp),
+                     0, nty - 1)
+        tj = np.clip(np.rint(np.arange(nxf) * exact_step_m / train_step_m).astype(np.intp),
+                     0, ntx - 1)
+        near |= jump[np.ix_(ti, tj)]
+    band &= near
     iy, jx = np.nonzero(band)
     xy = np.column_stack([x0 + exact_step_m * jx, y0 + exact_step_m * iy])
     return BandPlan(dist, inside, iy, jx, xy, r)

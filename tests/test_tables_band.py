@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from companion.orbit_table import OrbitTable, table_params_hash
+from companion.orbit_table import OrbitTable, TableError, table_params_hash
 from gcs_bridge.tables import ExactOrbits, TablesError, build_from_function
 from gcs_bridge.tables_band import local_spread, subdivision, upsample
 
@@ -36,12 +36,13 @@ def orbit_fn(xy):
     return ExactOrbits(np.where(ok[:, None], xy + off, np.nan), np.where(ok, h, np.nan), ok)
 
 
-def _params(band_m, step_m=0.5, grid_step_m=1.0):
+def _params(band_m, step_m=0.5, grid_step_m=1.0, jump_m=0.0):
     from companion.params import load_default_params
 
     p = load_default_params()
     t = dataclasses.replace(p.tables, tile_size_m=80.0, tile_overlap_m=20.0,
-                            grid_step_m=grid_step_m, exact_band_m=band_m, exact_step_m=step_m)
+                            grid_step_m=grid_step_m, exact_band_m=band_m, exact_step_m=step_m,
+                            exact_jump_m=jump_m)
     return dataclasses.replace(p, tables=t)
 
 
@@ -217,3 +218,81 @@ def test_real_map_band_holds_desired_orbits(tmp_path):
     assert ex.ok.all()
     assert np.allclose(rec[pick, 2], ex.height_m, atol=1e-4)
     assert np.allclose(rec[pick, :2] + xy[pick], ex.centre_xy_m, atol=1e-3)
+
+
+# ------------------------------------------------------- exact orbits near orbit jumps
+def test_jump_nodes_mark_both_sides_of_a_jump_dilated_by_one_node():
+    from gcs_bridge.tables_band import jump_nodes
+
+    ny, nx = 7, 9
+    h = np.full((ny, nx), 40.0)
+    h[:, 5:] = 52.0  # a 12 m jump between columns 4 and 5
+    off = np.zeros((ny, nx, 2))
+    ok = np.ones((ny, nx), dtype=bool)
+    m = jump_nodes(h, off, ok, 10.0)
+    assert m[:, 3:7].all() and not m[:, :3].any() and not m[:, 7:].any()
+    m0 = jump_nodes(h, off, ok, 10.0, dilate=0)
+    assert m0[:, 4:6].all() and not m0[:, :4].any() and not m0[:, 6:].any()
+    assert not jump_nodes(h, off, ok, 12.5).any()  # under the threshold
+    assert not jump_nodes(h, off, ok, 0.0).any()  # off
+    # a jump of the centre offset counts too
+    off2 = off.copy()
+    off2[4:, :, 1] = 8.0
+    assert not jump_nodes(np.full((ny, nx), 40.0), off2, ok, 5.0).any()  # height only
+    m2 = jump_nodes(np.full((ny, nx), 40.0), off2, ok, 5.0, centre=True)
+    assert m2[2:6].all() and not m2[:2].any() and not m2[6:].any()
+    # a node without an orbit is no jump (it is masked, never compared)
+    ok3 = ok.copy()
+    ok3[:, 5:] = False
+    h3 = np.where(ok3, h, np.nan)
+    assert not jump_nodes(h3, off, ok3, 10.0).any()
+
+
+def test_jump_band_holds_the_exact_orbit_away_from_facades(tables, tmp_path):
+    """The 20 m step of ``truth`` at x = 52.7 runs on north of the building (y > 40),
+    out of the 4 m facade band: only the jump criterion gives those cells their orbit."""
+    p = _params(4.0)
+    p = dataclasses.replace(p, tables=dataclasses.replace(p.tables, exact_jump_m=5.0))
+    path = tmp_path / "jump.tbl"
+    build_from_function(orbit_fn, AREA, p, path, map_hash="band-map", inside_fn=inside,
+                        workers=1, progress=False, hyper_subset=150)
+    xs = np.arange(50.0, 56.01, 0.5)
+    ys = np.arange(47.0, 57.01, 0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    q = np.column_stack([gx.ravel(), gy.ravel()])
+    assert (_facade_dist(q) > 4.0).all()
+    h, _ = truth(q)
+    with OrbitTable.load(path, "band-map", table_params_hash(p)) as t1, \
+            OrbitTable.load(tables[4.0]) as t0:
+        info = t1.header["gp"]["exact_band"]
+        r1, v1, _ = t1.lookup_raw(q)
+        r0, v0, _ = t0.lookup_raw(q)
+        with pytest.raises(TableError, match="other parameters"):
+            OrbitTable.load(tables[4.0], "band-map", table_params_hash(p)).close()
+    assert info["jump_m"] == 5.0 and info["n_jump_nodes"] > 0
+    assert v1.all() and v0.all()
+    # the exact orbit at the cells themselves (lookups at nodes), the GP blurs the step
+    assert np.allclose(r1[:, 2], h, atol=1e-4)
+    assert np.abs(r0[:, 2] - h).max() > 5.0
+    # both sides of the step carry a std that covers it
+    at_step = np.abs(q[:, 0] - 52.75) < 0.3
+    assert (r1[at_step, 3] >= 19.0).all()
+
+
+def test_params_refuse_a_negative_jump_and_hash_ignores_it_when_off(tmp_path):
+    from companion.params import ParamsError, default_params_path, load_params
+
+    text = default_params_path().read_text()
+    bad = tmp_path / "p.toml"
+    bad.write_text(re.sub(r"(?m)^exact_jump_m = \S+", "exact_jump_m = -2.0", text))
+    with pytest.raises(ParamsError, match="exact_jump_m"):
+        load_params(bad)
+    p = _params(3.0)
+    on = dataclasses.replace(p, tables=dataclasses.replace(p.tables, exact_jump_m=5.0))
+    off = dataclasses.replace(p, tables=dataclasses.replace(p.tables, exact_jump_m=0.0))
+    assert table_params_hash(on) != table_params_hash(off)
+    # jump alone (no facade band) still puts the fine-grid keys in the hash
+    p0 = _params(0.0)
+    j0 = dataclasses.replace(p0, tables=dataclasses.replace(p0.tables, exact_jump_m=5.0))
+    assert table_params_hash(j0) != table_params_hash(p0)
+    assert table_params_hash(_params(0.0, 0.5)) == table_params_hash(_params(0.0, 0.25))

@@ -54,7 +54,7 @@ def small_params():
     p = load_default_params()
     # the GP table itself (the exact band on top of it: tests/test_tables_band.py)
     tables = dataclasses.replace(p.tables, tile_size_m=80.0, tile_overlap_m=20.0,
-                                 exact_band_m=0.0)
+                                 exact_band_m=0.0, exact_jump_m=0.0)
     return dataclasses.replace(p, tables=tables)
 
 

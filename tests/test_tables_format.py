@@ -236,9 +236,10 @@ def test_params_hash_sections(params):
     # band's keys (tables built before those keys existed keep their hash)
     on = dataclasses.replace(params, tables=dataclasses.replace(params.tables, exact_band_m=3.0))
     assert table_params_hash(on) == on.hash("feasible", "orbit", "tables")
-    off = dataclasses.replace(params, tables=dataclasses.replace(params.tables, exact_band_m=0.0))
+    off = dataclasses.replace(params, tables=dataclasses.replace(params.tables, exact_band_m=0.0,
+                                                                 exact_jump_m=0.0))
     d = off.section_dict("feasible", "orbit", "tables")
-    for k in ("exact_band_m", "exact_step_m"):
+    for k in ("exact_band_m", "exact_step_m", "exact_jump_m"):
         d["tables"].pop(k)
     assert table_params_hash(off) == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
