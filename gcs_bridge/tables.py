@@ -227,8 +227,10 @@ def _progress(total: int, desc: str, enabled: bool) -> Any:
 
 # ---------------------------------------------------------------------------- build
 def exact_orbits_chunked(orbit_fn: OrbitFn, xy: FloatArray, progress: bool,
-                         chunk: int = 2000) -> ExactOrbits:
-    """Call ``orbit_fn`` in chunks (for the progress bar); NaN where not ok."""
+                         chunk: int = 2000,
+                         on_chunk: Callable[[int], None] | None = None) -> ExactOrbits:
+    """Call ``orbit_fn`` in chunks (for the progress bar, or ``on_chunk(n_done)`` from
+    another thread); NaN where not ok."""
     n = len(xy)
     centre = np.full((n, 2), np.nan)
     height = np.full(n, np.nan)
@@ -242,7 +244,27 @@ def exact_orbits_chunked(orbit_fn: OrbitFn, xy: FloatArray, progress: bool,
             height[a : a + chunk][good] = r.height_m[good]
             ok[a : a + chunk] = good
             bar.update(len(r.ok))
+            if on_chunk is not None:
+                on_chunk(a + len(r.ok))
     return ExactOrbits(centre, height, ok)
+
+
+def _wait_with_progress(fut: Any, counts: dict[str, int], desc: str, enabled: bool) -> None:
+    """Show a bar while a background job (``counts``: total, done) finishes, so a build
+    never sits silent after the GP tiles' bar is full."""
+    if fut.done() or not enabled:
+        return
+    with _progress(counts.get("total", 0), desc, enabled) as bar:
+        while not fut.done():
+            bar.total = counts.get("total", 0)
+            bar.update(counts.get("done", 0) - bar.n)
+            try:
+                fut.result(timeout=0.5)
+            except TimeoutError:
+                continue
+            except Exception:  # the caller's result() raises it
+                return
+        bar.update(counts.get("done", 0) - bar.n)
 
 
 def build_from_function(
@@ -322,6 +344,7 @@ def build_from_function(
     # on a thread alongside the GP tiles (the numba kernels release the GIL; the pool's
     # processes leave part of the 2 cores idle at the tiles' stragglers)
     band_pool, band_fut = None, None
+    band_counts: dict[str, int] = {}  # total, done: for the bar after the GP tiles
     if use_band:
         fine = _fine_grid(x0, y0, x1, y1, tp.exact_step_m)
         t_shape = (len(tys), len(txs))
@@ -333,7 +356,10 @@ def build_from_function(
                              exact_step_m=tp.exact_step_m, band_m=tp.exact_band_m,
                              nxf=fine.nx, nyf=fine.ny, candidate=cand.reshape(grid.ny, grid.nx),
                              jump=jump, train_step_m=tp.train_step_m)
-            return plan, exact_orbits_chunked(orbit_fn, plan.xy_m, False)
+            band_counts["total"] = len(plan.xy_m)
+            return plan, exact_orbits_chunked(
+                orbit_fn, plan.xy_m, False,
+                on_chunk=lambda n: band_counts.__setitem__("done", n))
 
         band_pool = ThreadPoolExecutor(1, thread_name_prefix="exact-band")
         band_fut = band_pool.submit(band_work)
@@ -389,6 +415,7 @@ def build_from_function(
     band_info: dict[str, Any] | None = None
     if band_fut is not None:  # exact orbits near facades (tables_band)
         t4 = time.perf_counter()
+        _wait_with_progress(band_fut, band_counts, "exact orbits near facades/jumps", progress)
         plan, band_exact = band_fut.result()
         layer = finish_band(
             plan, band_exact, grid_step_m=tp.grid_step_m, exact_step_m=tp.exact_step_m,

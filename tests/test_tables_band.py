@@ -296,3 +296,41 @@ def test_params_refuse_a_negative_jump_and_hash_ignores_it_when_off(tmp_path):
     j0 = dataclasses.replace(p0, tables=dataclasses.replace(p0.tables, exact_jump_m=5.0))
     assert table_params_hash(j0) != table_params_hash(p0)
     assert table_params_hash(_params(0.0, 0.5)) == table_params_hash(_params(0.0, 0.25))
+
+
+def test_a_build_waiting_for_the_band_shows_its_progress(capsys):
+    """After the GP tiles' bar is full, the band's exact orbits still running get a bar of
+    their own (total and count from the worker thread), and a failing job is not swallowed."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from gcs_bridge.tables import _wait_with_progress
+
+    counts: dict[str, int] = {}
+    go = threading.Event()
+
+    def job() -> int:
+        counts["total"] = 3000
+        for n in (1000, 2000, 3000):
+            go.wait(0.3)
+            counts["done"] = n
+        return 7
+
+    def bad() -> int:
+        go.wait(0.6)
+        raise RuntimeError("kernel failed")
+
+    with ThreadPoolExecutor(2) as pool:
+        fut = pool.submit(job)
+        _wait_with_progress(fut, counts, "exact orbits near facades/jumps", True)
+        assert fut.done() and fut.result() == 7
+        err = capsys.readouterr().err
+        assert "exact orbits near facades/jumps" in err and "3000/3000" in err
+        fut2 = pool.submit(bad)
+        _wait_with_progress(fut2, {}, "band", True)  # returns; result() raises
+        with pytest.raises(RuntimeError, match="kernel failed"):
+            fut2.result()
+        done = pool.submit(lambda: 1)
+        done.result()
+        _wait_with_progress(done, counts, "quiet", True)  # already done: no bar at all
+        assert "quiet" not in capsys.readouterr().err
