@@ -1,8 +1,11 @@
-"""Helpers for the deploy/preflight tests: small real orbit tables and Zenoh peers."""
+"""Helpers for the deploy, preflight, security and mission tests: free loopback ports,
+polling, small real orbit tables."""
 
 from __future__ import annotations
 
 import socket
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -18,6 +21,35 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def wait_for(pred: Callable[[], bool], timeout_s: float = 3.0) -> bool:
+    """Poll ``pred`` every 20 ms until it holds or ``timeout_s`` passes (its last value)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def route_area_table(out: Path, case: str, duration_s: float, margin_m: float = 30.0) -> Path:
+    """A small orbit table covering ``case``'s route for ``duration_s`` + 15 s (the settle),
+    built by the real CLI in its own process."""
+    import subprocess
+    import sys
+
+    from sim.mission import load_case_route
+
+    route = load_case_route(case)
+    xy = np.array([route.position_at(t) for t in np.arange(0.0, duration_s + 15.0, 0.5)])
+    lo, hi = xy.min(axis=0) - margin_m, xy.max(axis=0) + margin_m
+    res = subprocess.run(
+        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(out),
+         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
+         "--no-progress"], capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return out
 
 
 def free_udp_port() -> int:

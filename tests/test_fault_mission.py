@@ -21,12 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from sim.mission import FOLLOWERS, MissionConfig, MissionRun, load_run, run_mission
@@ -39,6 +36,7 @@ from sim.mission_faults import (
     parse_fault,
 )
 from sim.mission_procs import MissionError
+from tests.deploy_support import route_area_table
 
 DURATION_S = 30.0
 SPEEDUP = 3.0
@@ -107,18 +105,8 @@ def test_cli_refuses_a_bad_fault(capsys: pytest.CaptureFixture[str]) -> None:
 @pytest.fixture(scope="module")
 def table(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small orbit table covering the route's first 45 s (built by the real CLI)."""
-    from sim.mission import load_case_route
-
-    route = load_case_route("case1")
-    xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
-    lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
-    path = tmp_path_factory.mktemp("faulttable") / "case1-area.tbl"
-    res = subprocess.run(
-        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(path),
-         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
-         "--no-progress"], capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return path
+    return route_area_table(tmp_path_factory.mktemp("faulttable") / "case1-area.tbl", "case1",
+                            DURATION_S)
 
 
 def _fly(table: Path, out: Path, personality: str, duration_s: float,

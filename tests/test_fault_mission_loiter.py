@@ -17,8 +17,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import subprocess
-import sys
 from typing import Any
 
 import numpy as np
@@ -26,6 +24,7 @@ import pytest
 
 from sim.mission import MissionConfig, MissionRun, run_mission
 from sim.mission_faults import KillRestart
+from tests.deploy_support import route_area_table
 
 DURATION_S = 44.0
 KILL = KillRestart("uav1", 24.0, 18.0)
@@ -33,18 +32,8 @@ KILL = KillRestart("uav1", 24.0, 18.0)
 
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
-    from sim.mission import load_case_route
-
-    route = load_case_route("case1")
-    xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
-    lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
     base = tmp_path_factory.mktemp("loiterfault")
-    table = base / "case1-area.tbl"
-    res = subprocess.run(
-        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(table),
-         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
-         "--no-progress"], capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr[-2000:]
+    table = route_area_table(base / "case1-area.tbl", "case1", DURATION_S)
     cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
                         table_path=table, out_dir=base / "run", duration_s=DURATION_S,
                         speedup=4.0, relay=False, monitor=False, progress=False,

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from sim.mission import FOLLOWERS, MissionConfig, MissionRun, run_mission
+from tests.deploy_support import route_area_table
 
 DURATION_S = 20.0
 SPEEDUP = 4.0
@@ -41,20 +42,10 @@ def _route(tmp: Path) -> str:
 @pytest.fixture(scope="module")
 def mission_inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
     """The route and a small orbit table covering its first 30 s (built by the real CLI)."""
-    from sim.mission import load_case_route
 
     tmp = tmp_path_factory.mktemp("mission")
     case = _route(tmp)
-    route = load_case_route(case)
-    xy = np.array([route.position_at(t) for t in np.arange(0.0, DURATION_S + 15.0, 0.5)])
-    lo, hi = xy.min(axis=0) - 30.0, xy.max(axis=0) + 30.0
-    table = tmp / "case1-area.tbl"
-    res = subprocess.run(
-        [sys.executable, "-m", "gcs_bridge.cli", "tables", "build", "--out", str(table),
-         "--area", f"{lo[0]:.0f},{lo[1]:.0f},{hi[0]:.0f},{hi[1]:.0f}", "--workers", "1",
-         "--no-progress"], capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return case, table
+    return case, route_area_table(tmp / "case1-area.tbl", case, DURATION_S)
 
 
 def _fly(case: str, table: Path, out: Path, personality: str) -> MissionRun:

@@ -6,7 +6,6 @@ same rogue track IS delivered without it (so the test can fail)."""
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,16 +17,11 @@ import zenoh
 from companion import messages as m
 from companion.zenoh_link import ZenohLink
 from companion.zenoh_session import ZenohOptions, open_session
+from tests.deploy_support import free_port, wait_for
 
 DEPLOY = Path(__file__).resolve().parent.parent / "companion" / "deploy"
 USERS = {"gcs": "pw-gcs-123", "uav1": "pw-uav1-123", "uav2": "pw-uav2-123",
          "rogue": "pw-rogue-123"}
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _client(port: int, user: str | None, password: str | None = None,
@@ -51,7 +45,7 @@ def plain_router(tmp_path) -> Iterator[tuple[int, bool]]:
 
 
 def _router(tmp_path: Path, secure: bool) -> Iterator[tuple[int, bool]]:
-    port = _port()
+    port = free_port()
     users = tmp_path / "zenoh-users.txt"
     users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     users.chmod(0o600)
@@ -76,15 +70,6 @@ def _plan(uav: str, seq: int) -> bytes:
         m.PlanPoint(100.0 + seq, 1.0, 2.0, 80.0), m.PlanPoint(100.5 + seq, 2.0, 2.0, 80.0))))
 
 
-def _wait(pred: Any, timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 def _exchange(port: int, secure: bool) -> tuple[list[str], Any]:
     """uav2's companion link listens; the GCS, a rogue user and uav1 publish a track, and
     the rogue and uav1 publish uav1's plan. Returns the track sources delivered and the
@@ -101,14 +86,14 @@ def _exchange(port: int, secure: bool) -> tuple[list[str], Any]:
             sessions["rogue"].put(key, _track(1, "rogue", 999.0))
             sessions["uav1"].put(key, _track(2, "uav1", 888.0))
             sessions["gcs"].put(key, _track(3, "gcs", 10.0))
-            _wait(lambda: any(r.msg.source == "gcs" for r in link._tracks))
+            wait_for(lambda: any(r.msg.source == "gcs" for r in link._tracks))
             time.sleep(0.2)
             got = [r.msg.source for r in link.take_tracks()]
             sessions["rogue"].put(m.key_plan("demo", "uav1"), _plan("uav1", 50))  # spoof
             time.sleep(0.3)
             spoofed = link.pair_plan()
             sessions["uav1"].put(m.key_plan("demo", "uav1"), _plan("uav1", 5))
-            _wait(lambda: link.pair_plan() is not None)
+            wait_for(lambda: link.pair_plan() is not None)
             return got, (spoofed, link.pair_plan())
         finally:
             for s in sessions.values():

@@ -18,11 +18,9 @@ from __future__ import annotations
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +40,7 @@ from companion.zenoh_session import (
 from gcs_bridge.convoy import TrackConfig, publish_loop
 from gcs_bridge.routes import Route
 from gcs_bridge.sources.route_player import RoutePlayer
+from tests.deploy_support import free_port, wait_for
 from tests.tls_certs import Pki, have_openssl, issue, make_ca
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,12 +66,6 @@ def pki(tmp_path_factory) -> tuple[Pki, Pki]:
     issue(other, "gcs")
     issue(other, "router", server=True)
     return ours, other
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _router(port: int, pki: Pki, *, mtls: bool = True, acl: bool = True,
@@ -104,16 +97,7 @@ def _client(port: int, ca: Pki, name: str | None, cert: Pki | None = None,
 
 @pytest.fixture
 def port() -> int:
-    return _port()
-
-
-def _wait(pred: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
+    return free_port()
 
 
 def _route() -> Route:
@@ -141,7 +125,7 @@ def _plan(uav: str, seq: int) -> bytes:
 def _publisher_ready(session: Any) -> Any:
     """A track publisher, once the router knows a subscriber matches it (bounded wait)."""
     pub = session.declare_publisher(m.key_track(MISSION))
-    assert _wait(lambda: pub.matching_status.matching), "no subscriber matched within 3 s"
+    assert wait_for(lambda: pub.matching_status.matching), "no subscriber matched within 3 s"
     return pub
 
 
@@ -157,7 +141,7 @@ def test_gcs_track_over_tls_reaches_the_companion(pki, port, mtls):
         builder = publish_loop(gcs, RoutePlayer(_route(), start_s=1000.0), clock,
                                mission=MISSION, config=TrackConfig(rate_hz=2.0), max_messages=8)  # the link keeps 8
         got: list[m.ConvoyTrackMsg] = []
-        _wait(lambda: bool(got.extend(r.msg for r in link.take_tracks())) or len(got) >= 8)
+        wait_for(lambda: bool(got.extend(r.msg for r in link.take_tracks())) or len(got) >= 8)
     assert builder.seq == 8
     assert [g.seq for g in got] == list(range(1, 9))  # all of them, in order, over TLS
     assert [g.stamp_s for g in got] == [1000.0 + 0.5 * i for i in range(8)]
@@ -180,7 +164,7 @@ def test_mtls_refuses_a_client_without_a_certificate_or_from_another_ca(pki, por
             intruder.declare_subscriber(m.key_track(MISSION), lambda s: got.append(b"x"))
             pub = _publisher_ready(gcs)
             pub.put(_track(1, "gcs"))
-            assert _wait(lambda: bool(link._tracks))  # the certified companion receives it
+            assert wait_for(lambda: bool(link._tracks))  # the certified companion receives it
             time.sleep(0.2)  # and the intruder had as long as that, and more
             routers, peers = list(intruder.info.routers_zid()), list(intruder.info.peers_zid())
     assert [r.msg.source for r in link.take_tracks()] == ["gcs"]
@@ -209,12 +193,12 @@ def test_the_companion_refuses_a_router_it_cannot_verify(pki):
     cases = [(other, "router", {}),  # a stranger's router, certificate from another CA
              (ours, "dnsonly", {})]  # our CA, but DNS:localhost only: no IP 127.0.0.1 SAN
     for ca, server, extra in cases:
-        p = _port()
+        p = free_port()
         with open_session(_router(p, ca, mtls=False, acl=False, server=server)):
             with pytest.raises(ZenohOpenError, match=r"Unable to connect.*subjectAltName"):
                 open_session(_client(p, ours, "uav1", extra=extra))
     # control: the same name mismatch with the name check off connects (so it was the check)
-    p = _port()
+    p = free_port()
     with open_session(_router(p, ours, mtls=False, acl=False, server="dnsonly")), \
             open_session(_client(p, ours, "uav1", extra={TLS + "verify_name_on_connect": False})
                          ) as s:
@@ -238,14 +222,14 @@ def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any, int]:
             sessions["rogue"].put(key, _track(1, "rogue"))
             sessions["uav1"].put(key, _track(2, "uav1"))
             sessions["gcs"].put(key, _track(3, "gcs"))
-            _wait(lambda: any(r.msg.source == "gcs" for r in link._tracks))
+            wait_for(lambda: any(r.msg.source == "gcs" for r in link._tracks))
             time.sleep(0.2)
             got = [r.msg.source for r in link.take_tracks()]
             sessions["rogue"].put(m.key_plan(MISSION, "uav1"), _plan("uav1", 1))
             time.sleep(0.3)
             spoofed = link.pair_plan()
             sessions["uav1"].put(m.key_plan(MISSION, "uav1"), _plan("uav1", 5))
-            _wait(lambda: link.pair_plan() is not None and link.pair_plan().msg.seq == 5)  # type: ignore[union-attr]
+            wait_for(lambda: link.pair_plan() is not None and link.pair_plan().msg.seq == 5)  # type: ignore[union-attr]
             others = [b for b in eavesdropped if m.decode_track(b).source != "rogue"]
             return got, spoofed, link.pair_plan(), len(others)
         finally:
@@ -380,7 +364,7 @@ def test_relay_gcs_router_process_carries_the_track_over_mtls(pki, port, tmp_pat
         with link, open_session(ZenohOptions(config_file=gcs_cfg)) as gcs:
             pub = _publisher_ready(gcs)
             pub.put(_track(7, "gcs"))
-            assert _wait(lambda: bool(link._tracks))
+            assert wait_for(lambda: bool(link._tracks))
         assert [r.msg.seq for r in link.take_tracks()] == [7]
         from companion.preflight import check_zenoh  # preflight's zenoh line, over mTLS
 

@@ -175,17 +175,20 @@ def test_params_hash_ignores_the_band_keys_only_when_off():
     assert table_params_hash(_params(3.0)) != table_params_hash(_params(4.0))
 
 
-def test_params_refuse_a_negative_band(tmp_path):
+def _refused(tmp_path, key: str, value: str) -> None:
+    """The default params file with ``key = value`` is refused, naming the key."""
     from companion.params import ParamsError, default_params_path, load_params
 
-    text = default_params_path().read_text()
     bad = tmp_path / "p.toml"
-    bad.write_text(re.sub(r"(?m)^exact_band_m = \S+", "exact_band_m = -1.0", text))
-    with pytest.raises(ParamsError, match="exact_band_m"):
+    bad.write_text(re.sub(rf"(?m)^{key} = \S+", f"{key} = {value}",
+                          default_params_path().read_text()))
+    with pytest.raises(ParamsError, match=key):
         load_params(bad)
-    bad.write_text(re.sub(r"(?m)^exact_step_m = \S+", "exact_step_m = 0.0", text))
-    with pytest.raises(ParamsError, match="exact_step_m"):
-        load_params(bad)
+
+
+def test_params_refuse_a_negative_band(tmp_path):
+    _refused(tmp_path, "exact_band_m", "-1.0")
+    _refused(tmp_path, "exact_step_m", "0.0")
 
 
 def test_real_map_band_holds_desired_orbits(tmp_path):
@@ -280,13 +283,7 @@ def test_jump_band_holds_the_exact_orbit_away_from_facades(tables, tmp_path):
 
 
 def test_params_refuse_a_negative_jump_and_hash_ignores_it_when_off(tmp_path):
-    from companion.params import ParamsError, default_params_path, load_params
-
-    text = default_params_path().read_text()
-    bad = tmp_path / "p.toml"
-    bad.write_text(re.sub(r"(?m)^exact_jump_m = \S+", "exact_jump_m = -2.0", text))
-    with pytest.raises(ParamsError, match="exact_jump_m"):
-        load_params(bad)
+    _refused(tmp_path, "exact_jump_m", "-2.0")
     p = _params(3.0)
     on = dataclasses.replace(p, tables=dataclasses.replace(p.tables, exact_jump_m=5.0))
     off = dataclasses.replace(p, tables=dataclasses.replace(p.tables, exact_jump_m=0.0))

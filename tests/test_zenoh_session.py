@@ -92,10 +92,7 @@ def test_a_session_listens_nowhere_unless_told(config_file):
     before = _listening_ports()
     with open_session(ZenohOptions(config_file=cfg)):
         assert _listening_ports() - before == set()
-    port = socket.socket()
-    port.bind(("127.0.0.1", 0))
-    ep = f"tcp/127.0.0.1:{port.getsockname()[1]}"
-    port.close()
+    ep = f"tcp/127.0.0.1:{free_port()}"
     with open_session(ZenohOptions(config_file=cfg, listen=(ep,))):
         new = _listening_ports() - before
         assert len(new) == 1 and next(iter(new)).startswith("0100007F:")  # 127.0.0.1 only
