@@ -32,7 +32,8 @@ def test_offboard_engage_orbit_release_and_hand_back(params, table):
         s.gcs_set_mode(OFFBOARD)  # the documented way to give the companion control
         assert s.wait(lambda: s.link.state() is not None and s.link.state().mode == "OFFBOARD", 5)
         assert s.wait(lambda: s.comp.supervisor.state == State.ENGAGED, 5)
-        assert any(x.kind == "attitude_thrust" for x in s.comp.last_sent)
+        # the loop thread sets ENGAGED before that tick's command is sent: wait for the send
+        assert s.wait(lambda: any(x.kind == "attitude_thrust" for x in s.comp.last_sent), 2)
         s.wait(lambda: False, 40.0)
         errs = []
         for _ in range(10):
