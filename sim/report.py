@@ -30,6 +30,7 @@ import numpy as np
 
 from sim.kinematic import SimResult
 from sim.mission import FOLLOWERS, MissionRun
+from sim.mission_repeat import Aggregate
 
 # The paper's Table II (Oh et al., JGCD 2018; restated in shared/reference/equations.md):
 # metric -> {case: (LVFG, NMPC)}; out of communication as (uav1, uav2, both).
@@ -361,19 +362,79 @@ def _plots(result: SimResult, umap: Any, run: MissionRun, folder: Path) -> dict[
             for p in sorted(folder.glob("*.png"))}
 
 
-def table2_side_by_side(rows: dict[tuple[str, str], dict[str, Any]],
-                        cases: Sequence[str] = ("case1", "case2", "case3")) -> str:
-    """Markdown: this project's SITL Table II beside the paper's, LVFG and NMPC per case."""
+GUIDANCES = ("lvfg", "nmpc")  # Table II's column order; PAPER_TABLE2 tuples follow it
+
+
+def _head(cases: Sequence[str], guidances: Sequence[str]) -> list[str]:
     head = "| metric | " + " | ".join(
-        f"{c[-1:] and 'C' + c[-1]} {g} (paper)" for c in cases for g in ("LVFG", "NMPC")) + " |"
-    lines = [head, "|---|" + "---|" * (2 * len(cases))]
+        f"{c[-1:] and 'C' + c[-1]} {g.upper()} (paper)" for c in cases for g in guidances) + " |"
+    return [head, "|---|" + "---|" * (len(guidances) * len(cases))]
+
+
+def table2_side_by_side(rows: dict[tuple[str, str], dict[str, Any]],
+                        cases: Sequence[str] = ("case1", "case2", "case3"),
+                        guidances: Sequence[str] = GUIDANCES) -> str:
+    """Markdown: this project's SITL Table II beside the paper's, LVFG and NMPC per case
+    (or only the laws in ``guidances``)."""
+    lines = _head(cases, guidances)
     for key, label in METRIC_LABELS.items():
         cells = []
         for c in cases:
-            for col, g in enumerate(("lvfg", "nmpc")):
+            for g in guidances:
                 got = rows.get((c, g), {}).get(key)
-                ref = PAPER_TABLE2[key].get(c, (None, None))[col]
+                ref = PAPER_TABLE2[key].get(c, (None, None))[GUIDANCES.index(g)]
                 mine = _fmt(got) if got is not None else "-"
+                cells.append(f"{mine} ({_fmt(ref) if ref is not None else '-'})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _count(v: float) -> str:
+    """A median count: 5, 5.5."""
+    return str(int(v)) if v == int(v) else f"{v:.1f}"
+
+
+def _repeated_cell(agg: Aggregate, key: str) -> str:
+    if key == "out_of_comm":
+        o = agg.out_of_comm
+        if o is None:
+            return "-"
+        m, lo, hi = o.median, o.low, o.high
+        return (f"{_count(m[0])}/{_count(m[1])} ({_count(m[2])}) [{lo[0]}-{hi[0]}/{lo[1]}-{hi[1]} "
+                f"({lo[2]}-{hi[2]})], both out in {o.both_out_runs} of {o.n} runs")
+    s = agg.figures.get(key)
+    if s is None:
+        return "-"
+    few = f" n={s.n}" if s.n < agg.finished else ""
+    return f"{s.median:.2f} [{s.low:.2f}-{s.high:.2f}]{few}"
+
+
+def table2_repeated(aggs: dict[tuple[str, str], Aggregate],
+                    cases: Sequence[str] = ("case1", "case2", "case3"),
+                    guidances: Sequence[str] = GUIDANCES) -> str:
+    """Markdown: Table II of repeated runs (:class:`sim.mission_repeat.Aggregate` per case and
+    law): per cell the median over the runs that finished, [min-max] beside it, then the
+    paper's figure in parentheses; out of communication as the median UAV1/UAV2 (both),
+    the ranges, and in how many runs both UAVs were out at once (``n=`` in a cell: fewer
+    runs than finished had that figure)."""
+    lines = _head(cases, guidances)
+    runs = []
+    for c in cases:
+        for g in guidances:
+            a = aggs.get((c, g))
+            if a is None:
+                runs.append("-")
+            else:
+                failed = a.requested - a.finished
+                runs.append(f"{a.finished} of {a.requested}" + (f" ({failed} failed)" if failed else ""))
+    lines.append("| runs finished | " + " | ".join(runs) + " |")
+    for key, label in METRIC_LABELS.items():
+        cells = []
+        for c in cases:
+            for g in guidances:
+                a = aggs.get((c, g))
+                ref = PAPER_TABLE2[key].get(c, (None, None))[GUIDANCES.index(g)]
+                mine = _repeated_cell(a, key) if a is not None else "-"
                 cells.append(f"{mine} ({_fmt(ref) if ref is not None else '-'})")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -7,10 +7,16 @@ Examples::
     relay-sim mission case1 --realtime --duration 30 --out build/missions/try
     relay-sim mission all                            # 3 cases x {LVFG, NMPC}: Table II vs paper
     relay-sim mission case1 --fault gcs@20+5 --fault uav2@40+3   # kill + restart processes
+    relay-sim mission all --repeat 5                 # each of the six runs 5 times: medians
+    relay-sim mission all --guidance nmpc --repeat 5 --personality px4   # the NMPC runs only
+    relay-sim mission case3 --guidance nmpc --repeat 9                  # one case, 9 times
 
 The orbit table is the cached one for the default map (built on first use; ``--table`` to
 give another). Each run writes a report folder (metrics.json, report.md, plots/, logs/,
-tlogs/); ``all`` also writes ``table2.md`` beside them.
+tlogs/); ``all`` also writes ``table2.md`` beside them. ``--repeat K`` (K > 1) flies every
+case and law K times, interleaved (run 1 of each, then run 2, ...), into ``OUT/runN/CASE-LAW``
+and writes ``OUT/table2.md`` / ``table2.json`` with the median, [min-max] and run count of
+every figure (:mod:`sim.mission_repeat`).
 """
 
 from __future__ import annotations
@@ -77,6 +83,21 @@ def _fault(text: str) -> Any:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _repeat(text: str) -> int:
+    from sim.mission_repeat import MAX_REPEAT
+
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--repeat {text!r}: a whole number of runs, 1..{MAX_REPEAT}") from None
+    if not 1 <= k <= MAX_REPEAT:
+        raise argparse.ArgumentTypeError(
+            f"--repeat {k} not in 1..{MAX_REPEAT} (one run of 'all', six SITL missions, "
+            "takes 2.5-3.5 min)")
+    return k
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -121,7 +142,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="case1, case2, case3, a route file (CSV/GeoJSON), or 'all'")
     p.add_argument("--report-from", default=None, metavar="DIR",
                    help="do not fly: re-make the report of the finished mission in DIR")
-    p.add_argument("--guidance", choices=["nmpc", "lvfg"], default="nmpc")
+    p.add_argument("--guidance", choices=["nmpc", "lvfg", "both"], default=None,
+                   help="guidance law: nmpc, lvfg or both (default nmpc for one case, both "
+                        "for 'all'; 'all --guidance nmpc' flies only the NMPC runs)")
+    p.add_argument("--repeat", type=_repeat, default=1, metavar="K",
+                   help="fly every run K times (1..20, default 1), interleaved, into "
+                        "OUT/runN/CASE-LAW; table2.md gives median [min-max] per figure")
     p.add_argument("--fault", action="append", default=[], type=_fault, dest="faults",
                    metavar="TARGET@AT+DOWN",
                    help="kill a process (SIGKILL) AT s into the mission and restart it DOWN s "
@@ -195,6 +221,21 @@ def print_metrics(doc: dict[str, Any]) -> None:
     print()
 
 
+def plan(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
+    """(cases, guidance laws) to fly as a set (``all``, ``--guidance both`` or ``--repeat``
+    K > 1, with table2.md), or None for one plain run. ValueError for a combination that
+    cannot be flown as a set."""
+    laws = ("lvfg", "nmpc") if args.guidance in (None, "both") else (args.guidance,)
+    if args.case == "all":
+        return CASES, laws
+    if args.guidance != "both" and args.repeat == 1:
+        return None
+    if args.case not in CASES:
+        raise ValueError(f"--repeat and --guidance both need a built-in case ({', '.join(CASES)}) "
+                         f"or 'all', not {args.case!r}")
+    return (args.case,), laws if args.guidance == "both" else (args.guidance or "nmpc",)
+
+
 def run(args: argparse.Namespace) -> int:
     from sim.mission_procs import MissionError
 
@@ -205,12 +246,18 @@ def run(args: argparse.Namespace) -> int:
               "--report-from DIR", file=sys.stderr)
         return 2
     try:
+        flights = plan(args)
+    except ValueError as exc:
+        print(f"relay-sim mission: {exc}", file=sys.stderr)
+        return 2
+    guidance = args.guidance or "nmpc"
+    try:
         params_path, table = resolve_inputs(args)
-        if args.case == "all":
-            return _all(args, params_path, table)
-        out = Path(args.out or f"build/missions/{Path(args.case).stem}-{args.guidance}-"
+        if flights is not None:
+            return _fly_set(args, flights[0], flights[1], params_path, table)
+        out = Path(args.out or f"build/missions/{Path(args.case).stem}-{guidance}-"
                                 f"{args.personality}")
-        cfg = config_from(args, args.case, args.guidance, out, table, params_path)
+        cfg = config_from(args, args.case, guidance, out, table, params_path)
         doc = fly_one(cfg, plots=not args.no_plots)
     except (MissionError, ValueError, OSError) as exc:
         print(f"relay-sim mission: {exc}", file=sys.stderr)
@@ -242,36 +289,106 @@ def _remake(folder: Path, plots: bool) -> int:
     return 0
 
 
-def _all(args: argparse.Namespace, params_path: Path, table: Path) -> int:
-    from sim.report import table2_side_by_side
+Records = dict[tuple[str, str], list[dict[str, Any]]]
 
-    root = Path(args.out or f"build/missions/all-{args.personality}")
-    rows: dict[tuple[str, str], dict[str, Any]] = {}
-    failed = []
+
+def _fly_set(args: argparse.Namespace, cases: tuple[str, ...], laws: tuple[str, ...],
+             params_path: Path, table: Path) -> int:
+    """Fly every case x law ``args.repeat`` times, interleaved; write table2.md/.json."""
+    from sim.mission_repeat import flight_order
+
+    k = args.repeat
+    name = "all" if args.case == "all" else f"{args.case}-{'both' if len(laws) > 1 else laws[0]}"
+    root = Path(args.out or f"build/missions/{name}-{args.personality}")
+    order = flight_order(cases, laws, k)
+    records: Records = {(c, g): [] for c in cases for g in laws}
+    failed: list[str] = []
     t0 = time.monotonic()
-    for case in CASES:
-        for guidance in ("lvfg", "nmpc"):
-            out = root / f"{case}-{guidance}"
-            print(f"=== {case} {guidance.upper()} ({args.personality}) -> {out}", flush=True)
+    try:
+        for i, (r, case, guidance) in enumerate(order):
+            tag = f"{case}-{guidance}" if k == 1 else f"run{r}/{case}-{guidance}"
+            out = root / tag
+            what = f"{case} {guidance.upper()} ({args.personality}) -> {out}"
+            if k == 1:
+                print(f"=== {what}", flush=True)
+            else:
+                left = ""
+                if i:
+                    mins = (time.monotonic() - t0) / i * (len(order) - i) / 60.0
+                    left = f", about {mins:.0f} min left" if mins >= 1 else ", under 1 min left"
+                print(f"=== run {r}/{k} {what}  [flight {i + 1} of {len(order)}{left}]",
+                      flush=True)
             cfg = config_from(args, case, guidance, out, table, params_path)
             try:
                 doc = fly_one(cfg, plots=not args.no_plots)
             except Exception as exc:  # one failed run must not lose the others
-                print(f"relay-sim mission: {case} {guidance} failed: {exc}", file=sys.stderr)
-                failed.append(f"{case}-{guidance}")
+                print(f"relay-sim mission: {case} {guidance}"
+                      f"{'' if k == 1 else f' run {r}'} failed: {exc}", file=sys.stderr)
+                failed.append(tag)
+                records[(case, guidance)].append(
+                    {"run": r, "dir": str(out), "failed": f"{exc.__class__.__name__}: {exc}"})
                 continue
-            rows[(case, guidance)] = doc["metrics"]
+            records[(case, guidance)].append({"run": r, "dir": str(out),
+                                              "metrics": doc["metrics"]})
             print_metrics(doc)
-    text = (f"SITL Table II ({args.personality}, JSBSim + autopilot emulator, separate "
-            f"processes); this project's figure first, the paper's in brackets\n\n"
-            + table2_side_by_side(rows))
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "table2.md").write_text(text)
-    (root / "table2.json").write_text(json.dumps(
-        {f"{c}-{g}": v for (c, g), v in rows.items()}, indent=2, default=str) + "\n")
+    except KeyboardInterrupt:
+        _write_tables(root, args, cases, laws, records)
+        print(f"relay-sim mission: interrupted; {root}/table2.md has the runs that finished",
+              file=sys.stderr)
+        raise
+    text = _write_tables(root, args, cases, laws, records)
     print(text)
     print(f"all runs in {time.monotonic() - t0:.0f} s wall; {root}/table2.md")
     if failed:
-        print(f"relay-sim mission all: failed runs: {', '.join(failed)}", file=sys.stderr)
+        print(f"relay-sim mission {args.case}: failed runs: {', '.join(failed)}",
+              file=sys.stderr)
         return 1
     return 0
+
+
+def _write_tables(root: Path, args: argparse.Namespace, cases: tuple[str, ...],
+                  laws: tuple[str, ...], records: Records) -> str:
+    """ROOT/table2.md and table2.json; return the Markdown. One run each: as always (this
+    run's figure, the paper's in brackets); K > 1: medians (:func:`table2_repeat_text`)."""
+    from sim.report import table2_side_by_side
+
+    head = (f"SITL Table II ({args.personality}, JSBSim + autopilot emulator, separate "
+            f"processes)")
+    root.mkdir(parents=True, exist_ok=True)
+    if args.repeat == 1:
+        rows = {key: rec[0]["metrics"] for key, rec in records.items()
+                if rec and "metrics" in rec[0]}
+        text = (f"{head}; this project's figure first, the paper's in brackets\n\n"
+                + table2_side_by_side(rows, cases, laws))
+        blob: Any = {f"{c}-{g}": v for (c, g), v in rows.items()}
+    else:
+        text, blob = table2_repeat_text(head, args.repeat, records, cases, laws)
+    (root / "table2.md").write_text(text)
+    (root / "table2.json").write_text(json.dumps(blob, indent=2, default=str) + "\n")
+    return text
+
+
+def table2_repeat_text(head: str, k: int, records: Records, cases: tuple[str, ...],
+                       laws: tuple[str, ...]) -> tuple[str, dict[str, Any]]:
+    """(table2.md text, table2.json document) of K runs per case and law."""
+    from sim.mission_repeat import aggregate
+    from sim.report import table2_repeated
+
+    aggs = {key: aggregate([r.get("metrics") for r in rec]) for key, rec in records.items()
+            if rec}
+    text = (f"{head}: {k} runs of each, interleaved (run 1 of every case, then run 2, ...). "
+            "Per cell the median over the runs that finished, [min-max] over them, the "
+            "paper's figure in brackets last. Out of communication: the median sample "
+            "counts UAV1/UAV2 (both), each its own median, their ranges, and in how many "
+            "runs both UAVs were out at the same sample at least once.\n\n"
+            + table2_repeated(aggs, cases, laws) + "\n## Out of communication per run\n\n")
+    for (c, g), rec in records.items():
+        each = []
+        for r in rec:
+            oc = (r.get("metrics") or {}).get("out_of_comm")
+            each.append(f"{oc[0]}/{oc[1]} ({oc[2]})" if isinstance(oc, list | tuple)
+                        and len(oc) == 3 else ("failed" if "failed" in r else "-"))
+        text += f"- {c} {g.upper()}: {', '.join(each) or 'not flown'}\n"
+    blob = {"repeat": k, "runs": {f"{c}-{g}": rec for (c, g), rec in records.items()},
+            "medians": {f"{c}-{g}": a.as_json() for (c, g), a in aggs.items()}}
+    return text, blob
