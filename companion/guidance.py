@@ -113,6 +113,9 @@ class GuidanceInput:
     radius_m: float  # desired orbit radius r_d (params.orbit.r_d_m)
     pair: PairPlan | None = None
     no_fly: tuple[NoFlyZone, ...] = ()
+    # the orbits of the M stages past the horizon (k = N+1..N+M), for the NMPC's climb
+    # preview (companion.climb_preview); None: no preview (LVFG ignores it)
+    ahead: OrbitLookup | None = None
 
 
 @dataclass(slots=True)

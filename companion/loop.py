@@ -30,6 +30,7 @@ import numpy as np
 
 from companion import messages as m
 from companion.adapters.base import Adapter, CommandRefused, KeepsLoiter, Sent
+from companion.climb_preview import preview_stages, split_stages
 from companion.clock import Clock
 from companion.convoy_predict import ConvoyTrack, TrackRejected
 from companion.datatypes import Orbit, OrbitLookup, OrbitSource, VehicleState
@@ -119,6 +120,9 @@ class Companion:
         self.adapter: Adapter | None = None
         self.last_orbit: Orbit | None = None  # the last valid orbit at the convoy's cell
         self.hold_orbit: Orbit | None = None  # the orbit held while the track is stale
+        # the NMPC's climb preview: orbits looked up this many stages past the horizon
+        self.preview_stages = preview_stages(params.nmpc.ts_s, params.nmpc.climb_preview_s)
+        self.ahead: OrbitLookup | None = None
         self.last_output: GuidanceOutput | None = None
         self.last_convoy_xy: tuple[float, float] | None = None
         self.last_decision: Decision | None = None
@@ -179,19 +183,23 @@ class Companion:
         """Orbits for stages k = 0..N, and whether the convoy's own cell is valid."""
         n = self.guidance.horizon
         ts = self.guidance.ts_s
-        times = np.asarray(state.stamp_s + self.offset + ts * np.arange(n + 1), dtype=np.float64)
+        self.ahead = None
+        m = self.preview_stages
+        times = np.asarray(state.stamp_s + self.offset + ts * np.arange(n + 1 + m),
+                           dtype=np.float64)
         if hold:
             o = self.hold_orbit or self.last_orbit
             return (fixed_lookup(o, n + 1) if o is not None else None), False
         pred = self.track.predict(times, self.mission_now())
         self.last_convoy_xy = (float(pred.xy_m[0, 0]), float(pred.xy_m[0, 1]))
-        lk = self.orbits.lookup(pred.xy_m)
+        lk, self.ahead = split_stages(self.orbits.lookup(pred.xy_m), n + 1)
         valid = np.asarray(lk.valid, dtype=bool) & np.isfinite(lk.height_m)
         now_valid = bool(valid[0])
         if now_valid:
             self.last_orbit = Orbit(float(lk.centre_xy_m[0, 0]), float(lk.centre_xy_m[0, 1]),
                                     float(lk.height_m[0]), self.p.orbit.r_d_m)
         elif self.last_orbit is not None:  # convoy outside the table: hold the last valid orbit
+            self.ahead = None
             return fixed_lookup(self.last_orbit, n + 1), False
         self.hold_orbit = self.last_orbit
         if not valid.any():
@@ -307,7 +315,8 @@ class Companion:
 
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
                pair: PairPlan | None) -> GuidanceOutput | None:
-        inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair)
+        inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair,
+                            ahead=self.ahead)
         c = lookup.centre_xy_m[0]
         far = abs(math.hypot(state.x_m - float(c[0]), state.y_m - float(c[1]))
                   - self.p.orbit.r_d_m)

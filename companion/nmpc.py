@@ -40,6 +40,7 @@ from companion.circulation import (
     circulation_ratio,
     circulation_shortfall,
 )
+from companion.climb_preview import climb_preview
 from companion.guidance import (
     FloatArray,
     GuidanceCounters,
@@ -182,6 +183,9 @@ class Nmpc:
         if backend not in ("auto", "codegen", "interpreted"):
             raise ValueError(f"backend must be 'auto', 'codegen' or 'interpreted', got {backend!r}")
         self._ts = params.nmpc.ts_s
+        # climb preview (companion.climb_preview): metres a climb-limited UAV gains per stage
+        self._climb_stage_m = params.nmpc.climb_preview_rate_m_s * self._ts
+        self._preview = params.nmpc.climb_preview_s > 0
         self._m = max_no_fly
         self._qpsol = qpsol
         self._integrator = integrator
@@ -413,6 +417,8 @@ class Nmpc:
                 "(raise max_no_fly)"
             )
         c.orbit_filled += filled
+        if self._preview and inp.ahead is not None:
+            hgt = climb_preview(hgt, inp.ahead.height_m, inp.ahead.valid, self._climb_stage_m)
         x0 = state_vector(inp.state)
         if not np.all(np.isfinite(hgt)):
             self.circulation.reset()

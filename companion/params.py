@@ -92,6 +92,8 @@ class NmpcParams:
     q_circ: float
     wrong_way_s: float
     wrong_way_ratio: float
+    climb_preview_s: float
+    climb_preview_rate_m_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,6 +192,7 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("companion", "guided_loiter_period_s"): (_non_negative, ">= 0 (0 = off)"),
     ("companion", "guided_loiter_move_m"): (_non_negative, ">= 0 (0 = on the period only)"),
     ("nmpc", "q_circ"): (_non_negative, ">= 0"),
+    ("nmpc", "climb_preview_s"): (lambda v: 0 <= v <= 30, "in [0, 30] s (0 = off)"),
 }
 
 T = TypeVar("T")

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.climb_preview import preview_stages, split_stages
 from companion.datatypes import OrbitLookup, OrbitSource
 from companion.guidance import Guidance, GuidanceInput, NoFlyZone, PairPlan
 from companion.model import IX, IZ, NX, rk4_step, vehicle_state
@@ -158,7 +159,9 @@ def run_closed_loop(
     dur = route.duration_s if duration_s is None else float(duration_s)
     n_ticks = int(round(dur / ts)) + 1
     r_d = params.orbit.r_d_m
-    stage: FloatArray = ts * np.arange(horizon + 1, dtype=float)
+    # stages 0..N of the horizon, then the climb preview's M stages past it (NMPC only)
+    n_ahead = preview_stages(ts, params.nmpc.climb_preview_s)
+    stage: FloatArray = ts * np.arange(horizon + 1 + n_ahead, dtype=float)
     if x0 is None:
         first = orbits.lookup(route.at(np.array([0.0])))
         if not bool(first.valid[0]):
@@ -180,12 +183,12 @@ def run_closed_loop(
     plans: list[PairPlan | None] = [None] * n_uav
     for i in range(n_ticks):
         t = float(t_arr[i])
-        look = orbits.lookup(route.at(t + stage))
+        look, ahead = split_stages(orbits.lookup(route.at(t + stage)), horizon + 1)
         oc[i], oh[i], ov[i] = look.centre_xy_m[0], look.height_m[0], look.valid[0]
         outs = []
         for j, g in enumerate(guidances):
             pair = plans[(j + 1) % n_uav] if (share_plans and n_uav > 1) else None
-            inp = GuidanceInput(vehicle_state(xs[j], t), look, r_d, pair, no_fly)
+            inp = GuidanceInput(vehicle_state(xs[j], t), look, r_d, pair, no_fly, ahead)
             outs.append(g.step(inp))
         for j, out in enumerate(outs):
             states[j, i] = xs[j]

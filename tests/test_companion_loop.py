@@ -227,6 +227,27 @@ def test_convoy_outside_table_holds_last_valid_orbit(rig):
     assert link.of("attitude")
 
 
+def test_orbits_past_the_horizon_reach_the_nmpc_for_its_climb_preview(rig, params):
+    comp, clock, _, bus, _ = rig
+    seen = []
+    real = comp.guidance.step
+    comp.guidance.step = lambda inp, *a, **k: (seen.append(inp), real(inp, *a, **k))[1]
+    feed(bus, clock)
+    tick(comp, clock, 2)
+    m_ahead = round(params.nmpc.climb_preview_s / params.nmpc.ts_s)
+    assert m_ahead > 0 and seen, "the NMPC was not stepped"
+    ahead = seen[-1].ahead
+    assert ahead is not None and ahead.height_m.shape == (m_ahead,)
+    assert seen[-1].orbits.height_m.shape == (params.nmpc.horizon + 1,)
+    # the stages past the horizon are at the predicted convoy positions beyond it (5 m/s)
+    x_last = seen[-1].orbits.centre_xy_m[-1, 0]
+    np.testing.assert_allclose(np.diff(ahead.centre_xy_m[:, 0]), 2.5, atol=0.3)
+    assert ahead.centre_xy_m[0, 0] == pytest.approx(x_last + 2.5, abs=0.3)
+    feed(bus, clock, x=450.0)  # off the table: the last orbit is held, no preview
+    tick(comp, clock)
+    assert comp.ahead is None
+
+
 def test_no_valid_orbit_ever_waits_and_sends_nothing(rig):
     comp, clock, link, bus, _ = rig
     comp.orbits = Orbits(x_max=-1e9)

@@ -51,6 +51,9 @@ def test_missing_key(tmp_path):
         ("mission", "name", "a/b", "Zenoh key chunk"),
         ("orbit", "h_max_m", 10.0, "h_max_m must be above h_min_m"),
         ("uav", "v_max_m_s", 25.0, "v_max_m_s must be below v0_m_s"),
+        ("nmpc", "climb_preview_s", -1.0, r"in \[0, 30\] s"),
+        ("nmpc", "climb_preview_s", 31.0, r"in \[0, 30\] s"),
+        ("nmpc", "climb_preview_rate_m_s", 0.0, "must be > 0"),
     ],
 )
 def test_bad_values(section, key, value, msg):
