@@ -33,6 +33,10 @@ def test_px4_path_characterisation_through_the_companion_adapter() -> None:
     assert 0.8 < st["turn_rate"]["gain"] < 1.2
     assert st["roll"]["commanded"] < 0 and st["roll"]["settled"] < 0
     assert 0.1 < st["turn_rate"]["tau_s"] < 1.0
+    # TurnRateLoop integrates the error of the command that stood (27 % / 20 % measured;
+    # 55 % / 40 % when it charged a new command's error over the tick before)
+    assert st["turn_rate"]["overshoot_pct"] < 40.0
+    assert st["roll"]["overshoot_pct"] < 30.0
     assert st["climb"]["settled"] == pytest.approx(5.0, abs=0.8)  # envelope climb_max_m_s
     c = res["conditions"]
     assert c["adapter_refused"] == 0

@@ -211,27 +211,39 @@ def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, fl
 class TurnRateLoop:
     """Closes the loop on measured course rate: the autopilots turn at 0.7-0.9 of
     g tan(phi)/V (design.md, measured), so a pure feed-forward bank turns too wide.
-    w_eff = w_cmd + ki * integral(w_cmd - w_meas), the integral clamped to +-max_trim."""
+    w_eff = w_cmd + ki * integral(w_cmd - w_meas), the integral clamped to +-max_trim.
+
+    Each call integrates the interval since the one before against the command that stood
+    over it (the previous call's ``w_cmd``), not the one just given: a new command's error
+    is integrated from its own arrival on (charging it over the tick before opened every
+    turn-rate step with ~30 % extra command). An interval ending in a non-finite measured
+    rate is skipped (nothing integrated; the new command stands from then); a non-finite time
+    or command restarts the loop's interval (the next call integrates nothing)."""
 
     def __init__(self, ki: float = 0.6, max_trim_rad_s: float = 0.15) -> None:
         self.ki = ki
         self.max_trim = max_trim_rad_s
         self._integ = 0.0
         self._last_s: float | None = None
+        self._standing = 0.0  # the command given at _last_s, standing since
 
     def reset(self) -> None:
         self._integ = 0.0
         self._last_s = None
+        self._standing = 0.0
 
     def effective(self, w_cmd: float, w_meas: float, now_s: float) -> float:
-        if not math.isfinite(w_meas) or not math.isfinite(now_s):
-            return w_cmd + self.ki * self._integ  # a bad measurement never poisons the integral
-        if self._last_s is not None and 0.0 < now_s - self._last_s <= 2.0:
+        if not (math.isfinite(now_s) and math.isfinite(w_cmd)):
+            self._last_s = None  # nothing to time or stand: the next call starts an interval
+            return w_cmd + self.ki * self._integ
+        if (math.isfinite(w_meas) and self._last_s is not None
+                and 0.0 < now_s - self._last_s <= 2.0):
             dt = now_s - self._last_s
-            self._integ += (w_cmd - w_meas) * dt
+            self._integ += (self._standing - w_meas) * dt
             lim = self.max_trim / max(self.ki, 1e-9)
             self._integ = min(max(self._integ, -lim), lim)
-        self._last_s = now_s
+        self._last_s = now_s  # a bad measurement never poisons the integral: interval skipped
+        self._standing = w_cmd
         return w_cmd + self.ki * self._integ
 
 
