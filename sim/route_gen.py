@@ -96,6 +96,12 @@ def make_route(umap: UrbanMap, case: str, clearance_m: float = 3.0, ts_s: float 
         seg = street_path(clear, cell(a), cell(b), clearance_m)
         pts += seg if not pts else seg[1:]
     xy = np.array([[xs[j], ys[i]] for i, j in pts], dtype=float)
+    return play(umap, xy, speed, duration, ts_s, case)
+
+
+def play(umap: UrbanMap, xy: FloatArray, speed: float, duration: float, ts_s: float = 0.5,
+         name: str = "route") -> FloatArray:
+    """Rows (t_s, x_m, y_m): a street path (cell centres) smoothed and driven at ``speed``."""
     # smooth (moving average over ~9 m), keep the ends
     k = 9
     pad = np.vstack([np.repeat(xy[:1], k, 0), xy, np.repeat(xy[-1:], k, 0)])
@@ -105,13 +111,41 @@ def make_route(umap: UrbanMap, case: str, clearance_m: float = 3.0, ts_s: float 
     n = int(round(duration / ts_s)) + 1
     length = speed * duration
     if length > s[-1]:
-        raise RuntimeError(f"{case}: street path is {s[-1]:.0f} m, shorter than {length:.0f} m")
+        raise RuntimeError(f"{name}: street path is {s[-1]:.0f} m, shorter than {length:.0f} m")
     t = ts_s * np.arange(n)
     d = speed * t
     out = np.column_stack([t, np.interp(d, s, sm[:, 0]), np.interp(d, s, sm[:, 1])])
     inside = umap.building_at(out[:, 1:]) >= 0
     if np.any(inside):
-        raise RuntimeError(f"{case}: {int(inside.sum())} route points inside buildings")
+        raise RuntimeError(f"{name}: {int(inside.sum())} route points inside buildings")
+    return out
+
+
+def random_routes(umap: UrbanMap, n: int, seed: int, speed: float = 6.5, duration: float = 45.0,
+                  clearance_m: float = 3.0, span_m: tuple[float, float] = (250.0, 450.0),
+                  max_tries: int = 2000) -> list[FloatArray]:
+    """``n`` street routes (rows t_s, x_m, y_m) between random street points ``span_m`` apart
+    in a straight line, made as the shipped cases are: held-out routes for tuning and
+    benchmarks, so that nothing is tuned on Cases 1-3 alone. Deterministic in ``seed``."""
+    xs, ys, clear = clearance_grid(umap)
+    rng = np.random.default_rng(seed)
+    ok = np.argwhere(clear >= clearance_m + 3.0)
+    out: list[FloatArray] = []
+    for _ in range(max_tries):
+        if len(out) == n:
+            break
+        a = tuple(int(v) for v in ok[rng.integers(len(ok))])
+        b = tuple(int(v) for v in ok[rng.integers(len(ok))])
+        if not span_m[0] <= math.hypot(a[0] - b[0], a[1] - b[1]) * (xs[1] - xs[0]) <= span_m[1]:
+            continue
+        try:
+            pts = street_path(clear, (a[0], a[1]), (b[0], b[1]), clearance_m)
+            xy = np.array([[xs[j], ys[i]] for i, j in pts], dtype=float)
+            out.append(play(umap, xy, speed, duration, name=f"random route {len(out)}"))
+        except RuntimeError:  # no street path, too short, or smoothed into a building
+            continue
+    if len(out) < n:
+        raise RuntimeError(f"only {len(out)} of {n} random routes after {max_tries} tries")
     return out
 
 
