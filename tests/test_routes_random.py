@@ -16,16 +16,17 @@ def umap():
 
 
 def test_random_routes_are_deterministic_street_routes_at_the_speed(umap):
-    a = random_routes(umap, 3, seed=5, speed=6.5, duration=30.0)
-    b = random_routes(umap, 3, seed=5, speed=6.5, duration=30.0)
-    assert len(a) == 3
-    for ra, rb in zip(a, b, strict=True):
-        np.testing.assert_array_equal(ra, rb)
+    a = random_routes(umap, 2, seed=5, speed=6.5, duration=30.0)
+    b = random_routes(umap, 1, seed=5, speed=6.5, duration=30.0)  # the same first draw
+    assert len(a) == 2 and len(b) == 1
+    np.testing.assert_array_equal(a[0], b[0])
+    assert not np.array_equal(a[0], a[1])
+    for ra in a:
         assert ra.shape == (61, 3) and ra[-1, 0] == 30.0
         assert np.all(umap.building_at(ra[:, 1:]) < 0)  # every point in a street
         step = np.hypot(*np.diff(ra[:, 1:], axis=0).T)
         np.testing.assert_allclose(step, 6.5 * 0.5, rtol=0.05)  # played at the speed
-    c = random_routes(umap, 3, seed=6, speed=6.5, duration=30.0)
+    c = random_routes(umap, 1, seed=6, speed=6.5, duration=30.0)
     assert not np.array_equal(a[0], c[0])
 
 
