@@ -27,7 +27,7 @@ from companion.mavlink_link import COMPANION_COMPONENT, STREAM_RATES_HZ
 from companion.mavlink_telemetry import TelemetryDecoder
 from companion.params import Params
 from sim.autopilot.core import Vehicle, VehicleConfig
-from sim.commands.characterise_cmd import DT_S, Step, check_inputs, fit_step
+from sim.commands.characterise_cmd import DT_S, Step, check_inputs, fit_step, report
 from sim.fdm import FdmState, G, Wind
 from sim.mavlink_endpoint import Telemetry
 
@@ -245,21 +245,13 @@ def characterise_px4(params: Params, airspeed_m_s: float = 20.0, speed_step_m_s:
                      {"climb": lambda: v.state().climb_m_s})
     steps["climb"] = fit_step("climb", "m/s", ts, ys["climb"], climb)
 
-    tau = {k: s.tau_s for k, s in steps.items()}
-    return {
-        "personality": "px4",
-        "conditions": {"airspeed_m_s": airspeed_m_s, "speed_step_m_s": speed_step_m_s,
-                       "turn_rate_rad_s": turn_rate_rad_s, "bank_cmd_deg": math.degrees(bank_cmd),
-                       "bank_limited": abs(bank_cmd) < abs(bank) - 1e-9,
-                       "climb_step_m": climb_step_m, "climb_rate_cmd_m_s": climb, "alt_m": alt_m,
-                       "wind": asdict(wind or Wind()), "aircraft": v.fdm.aircraft,
-                       "personality": f"px4 OFFBOARD, companion Px4Adapter attitude at "
-                                      f"{stream_hz:g} Hz, commands every "
-                                      f"{params.companion.tick_s:g} s",
-                       "adapter_refused": rig.adapter.refused,
-                       "messages_to_vehicle": dict(rig.port.sent)},
-        "steps": {k: asdict(s) for k, s in steps.items()},
-        "suggested_params": {"tau_v_s": tau["speed"], "tau_wchi_s": tau["turn_rate"],
-                             "tau_wgamma_s": tau["climb"]},
-        "paper_assumes_s": 1.0 / 3.0,
-    }
+    return report("px4", steps, {
+        "airspeed_m_s": airspeed_m_s, "speed_step_m_s": speed_step_m_s,
+        "turn_rate_rad_s": turn_rate_rad_s, "bank_cmd_deg": math.degrees(bank_cmd),
+        "bank_limited": abs(bank_cmd) < abs(bank) - 1e-9,
+        "climb_step_m": climb_step_m, "climb_rate_cmd_m_s": climb, "alt_m": alt_m,
+        "wind": asdict(wind or Wind()), "aircraft": v.fdm.aircraft,
+        "personality": f"px4 OFFBOARD, companion Px4Adapter attitude at {stream_hz:g} Hz, "
+                       f"commands every {params.companion.tick_s:g} s",
+        "adapter_refused": rig.adapter.refused,
+        "messages_to_vehicle": dict(rig.port.sent)})

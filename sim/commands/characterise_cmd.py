@@ -201,15 +201,22 @@ def characterise(airspeed_m_s: float = 20.0, speed_step_m_s: float = 4.0,
     ts, ys = rig.record(window, lambda: v.state().climb_m_s)
     steps["climb"] = fit_step("climb", "m/s", ts, ys, climb_max)
 
+    return report("ardupilot", steps, {
+        "airspeed_m_s": airspeed_m_s, "speed_step_m_s": speed_step_m_s,
+        "turn_rate_rad_s": turn_rate_rad_s, "bank_cmd_deg": math.degrees(bank_cmd),
+        "bank_limited": abs(bank_cmd) < abs(bank) - 1e-9,
+        "climb_step_m": climb_step_m, "alt_m": alt_m,
+        "wind": asdict(wind or Wind()), "aircraft": v.fdm.aircraft,
+        "personality": "ardupilot GUIDED"})
+
+
+def report(personality: str, steps: dict[str, Step], conditions: dict[str, Any]) -> dict[str, Any]:
+    """The characterisation result both personalities write: conditions, every step's
+    figures, and the NMPC time constants they suggest (each step's t63)."""
     tau = {k: s.tau_s for k, s in steps.items()}
     return {
-        "personality": "ardupilot",
-        "conditions": {"airspeed_m_s": airspeed_m_s, "speed_step_m_s": speed_step_m_s,
-                       "turn_rate_rad_s": turn_rate_rad_s, "bank_cmd_deg": math.degrees(bank_cmd),
-                       "bank_limited": abs(bank_cmd) < abs(bank) - 1e-9,
-                       "climb_step_m": climb_step_m, "alt_m": alt_m,
-                       "wind": asdict(wind or Wind()), "aircraft": v.fdm.aircraft,
-                       "personality": "ardupilot GUIDED"},
+        "personality": personality,
+        "conditions": conditions,
         "steps": {k: asdict(s) for k, s in steps.items()},
         "suggested_params": {"tau_v_s": tau["speed"], "tau_wchi_s": tau["turn_rate"],
                              "tau_wgamma_s": tau["climb"]},
