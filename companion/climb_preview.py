@@ -67,10 +67,8 @@ def climb_preview(heights_m: FloatArray, ahead_m: FloatArray, ahead_valid: BoolA
     n1 = h.size
     out = h.copy()
     drop = climb_per_stage_m * np.arange(1, m + 1, dtype=float)
-    for k in range(n1):
-        window = allh[k + 1 : k + 1 + m]
-        if window.size:
-            out[k] = max(out[k], float(np.max(window - drop[: window.size])))
+    for k in range(n1):  # stage k sees stages k+1..k+M (always M of them: N+1+M looked up)
+        out[k] = max(out[k], float(np.max(allh[k + 1 : k + 1 + m] - drop)))
     return out
 
 

@@ -418,7 +418,11 @@ class Nmpc:
             )
         c.orbit_filled += filled
         if self._preview and inp.ahead is not None:
-            hgt = climb_preview(hgt, inp.ahead.height_m, inp.ahead.valid, self._climb_stage_m)
+            try:
+                hgt = climb_preview(hgt, inp.ahead.height_m, inp.ahead.valid,
+                                    self._climb_stage_m)
+            except ValueError as exc:  # a malformed ahead lookup: say so, command nothing
+                raise GuidanceError(f"orbits ahead: {exc}") from None
         x0 = state_vector(inp.state)
         if not np.all(np.isfinite(hgt)):
             self.circulation.reset()

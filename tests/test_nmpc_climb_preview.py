@@ -90,3 +90,34 @@ def test_with_the_preview_the_pair_is_up_when_the_step_comes(params):
     np.testing.assert_allclose(on.states[:, early, 2], off.states[:, early, 2], atol=0.5)
     # and the kinematic loop passed M = climb_preview_s / Ts stages past the horizon
     assert preview_stages(params.nmpc.ts_s, params.nmpc.climb_preview_s) > 0
+
+
+def _one_step_input(params, ahead):
+    from companion.datatypes import VehicleState
+    from companion.guidance import GuidanceInput
+
+    n1 = params.nmpc.horizon + 1
+    c = np.tile([0.0, 0.0], (n1, 1))
+    orbits = OrbitLookup(c, np.full(n1, 60.0), np.zeros(n1), np.ones(n1, bool))
+    st = VehicleState(stamp_s=0.0, x_m=45.0, y_m=0.0, z_m=60.0, chi_rad=np.pi / 2,
+                      gamma_rad=0.0, airspeed_m_s=20.0)
+    return GuidanceInput(state=st, orbits=orbits, radius_m=params.orbit.r_d_m, ahead=ahead)
+
+
+def test_the_nmpc_refuses_a_malformed_ahead_and_ignores_a_damaged_one(params):
+    from companion.guidance import GuidanceError
+
+    nmpc = Nmpc(params)
+    bad = OrbitLookup(np.zeros((4, 2)), np.full(4, 90.0), np.zeros(4), np.ones(3, bool))
+    with pytest.raises(GuidanceError, match="orbits ahead"):
+        nmpc.step(_one_step_input(params, bad))
+    # NaN or invalid stages ahead (a damaged table page) are ignored: the same plan as none
+    m = 8
+    damaged = OrbitLookup(np.full((m, 2), np.nan), np.full(m, np.nan), np.zeros(m),
+                          np.zeros(m, bool))
+    a = Nmpc(params).step(_one_step_input(params, damaged))
+    b = Nmpc(params).step(_one_step_input(params, None))
+    np.testing.assert_allclose(a.plan.states, b.plan.states, atol=1e-9)
+    high = OrbitLookup(np.zeros((m, 2)), np.full(m, 120.0), np.zeros(m), np.ones(m, bool))
+    c = Nmpc(params).step(_one_step_input(params, high))
+    assert c.command.climb_rate_m_s > b.command.climb_rate_m_s + 0.5  # a real preview climbs now
