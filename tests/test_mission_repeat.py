@@ -159,10 +159,12 @@ class Fleet:
 
     def __init__(self, fail: set[tuple[int, str, str]] | None = None) -> None:
         self.flown: list[tuple[str, str, Path]] = []
+        self.shots: list[Path | None] = []
         self.fail = fail or set()
 
     def __call__(self, cfg: Any, plots: bool) -> dict[str, Any]:
         self.flown.append((cfg.case, cfg.guidance, cfg.out_dir))
+        self.shots.append(cfg.monitor_shot)
         n = sum(1 for c, g, _ in self.flown if (c, g) == (cfg.case, cfg.guidance))
         if (n, cfg.case, cfg.guidance) in self.fail:
             raise RuntimeError("companion uav2 never engaged")
@@ -235,6 +237,14 @@ def test_one_case_repeated(fleet: Fleet, tmp_path: Path) -> None:
     assert fleet.flown == [("case3", "nmpc", root / "run1" / "case3-nmpc"),
                            ("case3", "nmpc", root / "run2" / "case3-nmpc")]
     assert set(json.loads((root / "table2.json").read_text())["medians"]) == {"case3-nmpc"}
+
+
+def test_each_run_of_a_set_takes_its_own_monitor_picture(fleet: Fleet, tmp_path: Path) -> None:
+    root = tmp_path / "shots"
+    assert sim_cli.main(["mission", "case1", "--repeat", "2", "--out", str(root), "--quiet",
+                         "--monitor-shot", str(tmp_path / "pics" / "monitor.png")]) == 0
+    assert fleet.shots == [root / "run1" / "case1-nmpc" / "monitor.png",
+                           root / "run2" / "case1-nmpc" / "monitor.png"]
 
 
 def test_all_once_writes_todays_table(fleet: Fleet, tmp_path: Path) -> None:

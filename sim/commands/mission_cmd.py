@@ -26,6 +26,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--monitor-port", type=int, default=0, help="monitor HTTP port (0: free)")
     p.add_argument("--no-plots", action="store_true", help="skip the plots in the report")
     p.add_argument("--monitor-shot", default=None, metavar="PNG",
-                   help="save a picture of the operator monitor mid-mission (needs chromium)")
+                   help="save a picture of the operator monitor mid-mission (needs chromium); "
+                        "for a set of runs, one per run as OUT/.../CASE-LAW/<PNG's name>")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -319,6 +321,8 @@ def _fly_set(args: argparse.Namespace, cases: tuple[str, ...], laws: tuple[str, 
                 print(f"=== run {r}/{k} {what}  [flight {i + 1} of {len(order)}{left}]",
                       flush=True)
             cfg = config_from(args, case, guidance, out, table, params_path)
+            if cfg.monitor_shot is not None:  # one picture per run, in that run's folder
+                cfg = replace(cfg, monitor_shot=out / cfg.monitor_shot.name)
             try:
                 doc = fly_one(cfg, plots=not args.no_plots)
             except Exception as exc:  # one failed run must not lose the others
