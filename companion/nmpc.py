@@ -1,7 +1,7 @@
 """The paper's NMPC (Section IV, Eqs. 12-23, 38, 39) for one relay UAV of a pair.
 
 Built once with CasADi (single shooting: the Euler model of Eq. 11 is unrolled symbolically,
-so the decision vector is the N controls plus one slack per stage), solved every tick:
+so the decision vector is the N controls plus three slacks per stage), solved every tick:
 
 - cost Eqs. 12-17 with per-stage orbits (centre, height) and the pair UAV's predicted
   positions (the d~ term is switched off when there is no pair plan);
@@ -9,7 +9,10 @@ so the decision vector is the N controls plus one slack per stage), solved every
 - UAV-UAV separation r_c (Eq. 22), circular no-fly zones (Eq. 23, with each zone's own
   radius) and the flight-path angle limit as soft constraints ``S_k <= s_k, s_k >= 0`` with
   an exact penalty ``mu_c (s_k + s_k^2 / 2)`` in the cost: the problem is always feasible,
-  and with no violation available the slack is zero, so the constraint holds exactly;
+  and with no violation available the slack is zero, so the constraint holds exactly. Each
+  group (separation, no-fly zones, path angle) has its own slack at each stage: with one
+  shared slack, a stage that paid to exceed gamma_max (a steep dive for a falling orbit)
+  had its no-fly zones relaxed by as much for free, and the UAV flew into them;
 - warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
 - optional wrong-way recovery (not in the paper; ``params.nmpc.q_circ`` > 0): a circulation
   term switched on while :attr:`Nmpc.circulation` (``companion.circulation``) says the UAV
@@ -55,11 +58,13 @@ from companion.guidance import (
 )
 from companion.lvfg import Lvfg
 from companion.model import (
+    ICHI,
     IGAMMA,
     INTEGRATORS,
     IUV,
     IUWCHI,
     IUWGAMMA,
+    IV,
     IX,
     IY,
     IZ,
@@ -72,6 +77,7 @@ from companion.model import (
 from companion.params import Params
 
 _EPS_D = 1e-6  # smoothing inside square roots (m^2, normalised units)
+N_SLACK = 3  # soft-constraint slacks per stage: UAV-UAV separation, no-fly zones, path angle
 
 # QP solvers for sqpmethod and their quiet options (measured in docs/benchmarks.md)
 QP_SOLVERS: dict[str, dict[str, Any]] = {
@@ -159,6 +165,7 @@ class Nmpc:
         tol: float = 1e-6,
         integrator: str = "lag_simpson",
         hessian: str = "gauss-newton",
+        terminal_turn: bool = True,
         backend: str = "auto",
         cache_dir: Path | None = None,
         deadline_s: float | None = None,
@@ -180,6 +187,7 @@ class Nmpc:
         if hessian not in ("gauss-newton", "exact"):
             raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
         self._hessian = hessian
+        self._terminal_turn = bool(terminal_turn)  # False only to measure what it buys
         if backend not in ("auto", "codegen", "interpreted"):
             raise ValueError(f"backend must be 'auto', 'codegen' or 'interpreted', got {backend!r}")
         self._ts = params.nmpc.ts_s
@@ -243,7 +251,7 @@ class Nmpc:
         uav, w = p.uav, p.nmpc
         P = ca.SX.sym("p", lay.size)
         U = ca.SX.sym("u", NU, n)
-        S = ca.SX.sym("s", n)
+        S = ca.SX.sym("s", N_SLACK * n)  # per stage: separation, no-fly zones, path angle
         x = P[lay.x0]
         cen = ca.reshape(P[lay.centre], 2, n + 1)
         hgt = P[lay.height]
@@ -281,18 +289,29 @@ class Nmpc:
                 a = circulation_ratio(x, cen[0, k], cen[1, k], cvx, cvy, r_d, uav.v0_m_s, ca)
                 res.append(circ_on * math.sqrt(w.q_circ) * circulation_shortfall(a, ca))
             if k >= 1:
-                s = S[k - 1]
+                s_sep, s_nfz, s_gam = (S[N_SLACK * (k - 1) + i] for i in range(N_SLACK))
                 d3 = x[IX : IZ + 1] - pair[:, k]
                 sep = (r_c - ca.sqrt(ca.dot(d3, d3) + _EPS_D)) / r_c
-                g.append(pair_on * sep - s)
+                g.append(pair_on * sep - s_sep)
                 for j in range(m):
                     dz = x[IX : IY + 1] - nfz[0:2, j]
                     rad = nfz[2, j]
-                    g.append(nfz[3, j] * (rad - ca.sqrt(ca.dot(dz, dz) + _EPS_D)) / rad - s)
-                g.append(x[IGAMMA] ** 2 / gmax2 - 1.0 - s)
+                    g.append(nfz[3, j] * (rad - ca.sqrt(ca.dot(dz, dz) + _EPS_D)) / rad - s_nfz)
+                g.append(x[IGAMMA] ** 2 / gmax2 - 1.0 - s_gam)
             if k < n:
                 x = discrete_step(x, U[:, k], uav, self._ts, self._integrator)
                 xs.append(x)
+        # terminal safe turn (not in the paper): from the last stage the UAV can circle left at
+        # full turn rate without entering a zone, so a zone met past the horizon can still be
+        # turned away from. Without it the 3 s horizon let a UAV fly into a corner from which
+        # no turn missed the zone (held-out routes with a zone, docs/guidance.md)
+        r_turn = x[IV] / uav.w_chi_max_rad_s
+        turn_c = x[IX : IY + 1] + r_turn * ca.vertcat(-ca.sin(x[ICHI]), ca.cos(x[ICHI]))
+        for j in range(m if self._terminal_turn else 0):
+            dz = turn_c - nfz[0:2, j]
+            rad = nfz[2, j]
+            g.append(nfz[3, j] * (rad + r_turn - ca.sqrt(ca.dot(dz, dz) + _EPS_D)) / rad
+                     - S[N_SLACK * (n - 1) + 1])
         rvec = ca.vertcat(*res)
         cost = 0.5 * ca.dot(rvec, rvec) + w.mu_c * (ca.sum1(S) + 0.5 * ca.dot(S, S))
         wvec = ca.vertcat(ca.vec(U), S)
@@ -317,7 +336,7 @@ class Nmpc:
         else:
             opts = {
                 "ipopt": {"print_level": 0, "max_iter": max(self._max_iter, 100), "tol": tol,
-                          "sb": "yes"},
+                          "constr_viol_tol": max(tol, 1e-12), "sb": "yes"},
                 "print_time": False,
                 "error_on_fail": False,
             }
@@ -326,7 +345,7 @@ class Nmpc:
             # semi-definite whatever the constraints do, so the QP stays convex
             lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
             jr = ca.jacobian(rvec, wvec)
-            hdiag = ca.DM(np.concatenate([np.zeros(NU * n), np.full(n, w.mu_c)]))
+            hdiag = ca.DM(np.concatenate([np.zeros(NU * n), np.full(N_SLACK * n, w.mu_c)]))
             hgn = lam_f * (ca.mtimes(jr.T, jr) + ca.diag(hdiag))
             opts["hess_lag"] = ca.Function(
                 "nmpc_hess_gn", [wvec, P, lam_f, lam_g], [hgn],
@@ -335,8 +354,8 @@ class Nmpc:
         solver = ca.nlpsol("nmpc_nlp", self._solver_name, nlp, opts)
         lo = np.tile([uav.v0_m_s - uav.v_max_m_s, -uav.w_chi_max_rad_s, -uav.w_gamma_max_rad_s], n)
         hi = np.tile([uav.v0_m_s + uav.v_max_m_s, uav.w_chi_max_rad_s, uav.w_gamma_max_rad_s], n)
-        lbx = np.concatenate([lo, np.zeros(n)])
-        ubx = np.concatenate([hi, np.full(n, np.inf)])
+        lbx = np.concatenate([lo, np.zeros(N_SLACK * n)])
+        ubx = np.concatenate([hi, np.full(N_SLACK * n, np.inf)])
         self._u_lo, self._u_hi = lo.reshape(n, NU), hi.reshape(n, NU)
         # one stacked input z = (w0, p, lam_x0, lam_g0), one stacked output
         # y = (w, f, lam_x, lam_g, kkt, viol): a single conversion each way per tick
@@ -396,11 +415,15 @@ class Nmpc:
             pv[lay.circ] = 0.0
         z = np.zeros((self._m, 4))
         z[:, 2] = 1.0
-        # zones are kept at the sampling instants only: inflate each so that the straight
-        # chord between two samples outside it (at most (v0 + v_max) Ts long) misses the zone
-        half = 0.5 * (self._p.uav.v0_m_s + self._p.uav.v_max_m_s) * self._ts
+        # zones are kept at the sampling instants only: inflate each so that the path between
+        # two samples outside it misses the zone: the straight chord (at most (v0 + v_max) Ts
+        # long) plus the sagitta of a full-rate turn's arc over it, w_max v Ts^2 / 8
+        uav = self._p.uav
+        v_top = uav.v0_m_s + uav.v_max_m_s
+        half = 0.5 * v_top * self._ts
+        sag = uav.w_chi_max_rad_s * v_top * self._ts**2 / 8.0
         for i, nf in enumerate(inp.no_fly):
-            z[i] = (nf.centre_x_m, nf.centre_y_m, math.hypot(nf.radius_m, half), 1.0)
+            z[i] = (nf.centre_x_m, nf.centre_y_m, math.hypot(nf.radius_m, half) + sag, 1.0)
         pv[lay.nfz] = z.reshape(-1)
         return pv
 
@@ -490,9 +513,15 @@ class Nmpc:
         given controls for an input: lets a benchmark compare solvers on the same problem."""
         cen, hgt, _ = check_input(inp, self._n)
         pv = self.pack(inp, state_vector(inp.state), cen, hgt)
-        w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1), np.zeros(self._n)])
-        g = np.asarray(self._g_fn(w, pv)).reshape(self._n, -1)
-        w[NU * self._n :] = np.maximum(g.max(axis=1), 0.0)
+        n, m = self._n, self._m
+        w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1), np.zeros(N_SLACK * n)])
+        g_all = np.asarray(self._g_fn(w, pv)).reshape(-1)
+        g = g_all[: n * (m + 2)].reshape(n, -1)  # per stage: sep, m zones, gamma
+        slack = np.stack([g[:, 0], g[:, 1 : 1 + m].max(axis=1, initial=-np.inf), g[:, -1]], axis=1)
+        if m and self._terminal_turn:  # then the terminal safe turn, one per zone, on the
+            # last stage's no-fly slack
+            slack[-1, 1] = max(slack[-1, 1], float(g_all[n * (m + 2) :].max()))
+        w[NU * n :] = np.maximum(slack, 0.0).reshape(-1)
         return float(self._f_fn(w, pv))
 
     # ------------------------------------------------------------------ helpers

@@ -105,6 +105,41 @@ def test_no_fly_zone_is_never_entered(params) -> None:
     assert d.min() < zone.radius_m + 15.0
 
 
+def test_no_fly_zone_past_the_horizon_is_not_a_trap(params) -> None:
+    """A zone met while the orbit drops 50 m: the 3 s horizon alone let the UAV fly into a
+    corner from which no turn missed the zone (found on held-out routes with a zone,
+    ``python -m sim.bench heldout``); the terminal safe turn keeps a way out."""
+    zone = NoFlyZone(120.0, 45.0, 20.0)
+    src = SyntheticOrbitSource(80.0, height_step_m=-50.0, step_x_m=60.0)
+    x0 = initial_states(np.zeros(2), 80.0, 45.0, 20.0, (math.pi / 2, -math.pi / 2))
+
+    def clearance(terminal_turn: bool) -> float:
+        gs = [Nmpc(params, terminal_turn=terminal_turn, backend="interpreted") for _ in range(2)]
+        res = run_closed_loop(gs, straight_route(10.0, 20.0), src, params, no_fly=(zone,), x0=x0)
+        assert all(g.counters.fallback_shift + g.counters.fallback_lvfg == 0 for g in gs)
+        d = np.hypot(res.fine_xyz_m[..., 0] - zone.centre_x_m, res.fine_xyz_m[..., 1] - zone.centre_y_m)
+        return float(d.min() - zone.radius_m)
+
+    assert clearance(True) >= 0.0
+    assert clearance(False) < -1.0  # the scenario is a trap without it
+
+
+def test_no_fly_slack_is_not_bought_by_the_path_angle(params, nmpc) -> None:
+    """Each soft-constraint group has its own slack: a stage that pays to exceed gamma_max
+    does not relax its no-fly zones. With one shared slack per stage it did, for free: the
+    zone below is violated by less (normalised) than the path angle, and cost nothing."""
+    from companion.model import rollout
+
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    x[4] = 0.4  # path angle held above gamma_max = 0.25 at every stage by these controls
+    u = np.tile([20.0, 20.0 / 45.0, 0.0], (params.nmpc.horizon, 1))
+    at2 = rollout(x, u, params.uav, params.nmpc.ts_s, "lag_simpson")[2]
+    zone = NoFlyZone(float(at2[0]), float(at2[1]), 10.0)  # stage 2 sits at its centre
+    free = nmpc.cost_of(_inp(params, x), u)
+    with_zone = nmpc.cost_of(_inp(params, x, no_fly=(zone,)), u)
+    assert with_zone > free + params.nmpc.mu_c  # the zone's violation is paid for
+
+
 def test_codegen_and_interpreted_agree(params, nmpc, compiled) -> None:
     x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
     pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))

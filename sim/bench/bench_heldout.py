@@ -10,13 +10,18 @@ truth). Variants:
 - ``no preview``: the same with ``[nmpc] climb_preview_s = 0`` (the paper's stage heights);
 - ``k = 2, no preview``: that, with the table's heights inflated by 2 GP std instead of the
   default's k (the defaults of session 3);
-- ``LVFG``: the baseline on the default table.
+- ``LVFG``: the baseline on the default table;
+- ``default, no-fly zone``: the default with a 20 m no-fly zone on each route
+  (:func:`no_fly_zone`: on the orbit 40 % into the route, away from the start), scored as
+  above plus routes whose 50 Hz track entered it and the smallest clearance;
+- ``no terminal turn, no-fly zone``: that without the NMPC's terminal safe turn (what it buys).
 
 Per variant: routes flown, mean orbit distance and height error over the routes, the
 out-of-communication samples summed over routes and UAVs, UAV-routes with more than 2,
 samples with both UAVs out, and routes with any.
 
-``python -m sim.bench heldout [--quick]`` (quick: 4 routes of one seed, default and LVFG).
+``python -m sim.bench heldout [--quick]`` (quick: 4 routes of one seed, default, LVFG and the
+no-fly variant).
 """
 
 from __future__ import annotations
@@ -30,19 +35,60 @@ SEEDS = (1, 2, 3)
 N_ROUTES = (10, 12, 16)  # per seed: 38 routes
 
 
+NO_FLY_AT = 0.4  # the no-fly variant's zone sits on the orbit flown this far into the route
+NO_FLY_RADIUS_M = 20.0  # as Case 1's no-fly zone
+
+
+NO_FLY_START_CLEAR_M = 60.0  # ...and at least this far outside the UAVs' start positions
+
+
+def no_fly_zone(route: Any, source: Any, index: int, r_d_m: float) -> Any:
+    """The no-fly variant's zone for route ``index``: a 20 m circle centred on the orbit
+    circle the table gives at the convoy's position ``NO_FLY_AT`` into the route, at a bearing
+    drawn from ``index`` (deterministic), so the UAVs must leave the orbit to pass it. A
+    bearing whose zone lies within ``NO_FLY_START_CLEAR_M`` of where the UAVs start (the start
+    orbit at phases 0 and pi) is drawn again: a zone nobody can turn away from in time tests
+    the start, not the guidance. None where the table has no orbit there or no bearing fits."""
+    from companion.guidance import NoFlyZone
+
+    k = int(NO_FLY_AT * (len(route.t_s) - 1))
+    look = source.lookup(route.xy_m[k:k + 1])
+    first = source.lookup(route.xy_m[:1])
+    if not (bool(look.valid[0]) and bool(first.valid[0])):
+        return None
+    starts = first.centre_xy_m[0] + r_d_m * np.array([[1.0, 0.0], [-1.0, 0.0]])
+    rng = np.random.default_rng(1000 + index)
+    for _ in range(20):
+        bearing = rng.uniform(0.0, 2.0 * np.pi)
+        c = look.centre_xy_m[0] + r_d_m * np.array([np.cos(bearing), np.sin(bearing)])
+        if np.hypot(*(starts - c).T).min() >= NO_FLY_RADIUS_M + NO_FLY_START_CLEAR_M:
+            return NoFlyZone(centre_x_m=float(c[0]), centre_y_m=float(c[1]),
+                             radius_m=NO_FLY_RADIUS_M)
+    return None
+
+
 def _score(params: Any, umap: Any, truth: Any, source: Any, routes: list[Any],
-           guidance: str) -> dict[str, Any]:
+           guidance: str, no_fly: bool = False, **nmpc_kw: Any) -> dict[str, Any]:
     from sim.kinematic import ConvoyRoute, run_closed_loop
     from sim.metrics import table2_row, visible_mask
-    from sim.scenarios import make_guidance
+    from sim.scenarios import make_guidance, no_fly_clearance
 
     dist, hgt, ooc, over2, both, routes_both, flown = [], [], 0, 0, 0, 0, 0
+    sep, eff_v, eff_chi, not_ok, ticks, clear = [], [], [], 0, 0, []
     for i, rows in enumerate(routes):
         route = ConvoyRoute(t_s=rows[:, 0], xy_m=rows[:, 1:], name=f"r{i}")
         if not bool(source.lookup(route.xy_m[:1]).valid[0]):
             continue  # the table has no orbit at the start: nowhere to place the UAVs
-        res = run_closed_loop([make_guidance(guidance, params) for _ in range(2)], route,
-                              source, params, duration_s=float(route.t_s[-1]))
+        zones = ()
+        if no_fly:
+            zone = no_fly_zone(route, source, i, params.orbit.r_d_m)
+            if zone is None:
+                continue
+            zones = (zone,)
+        res = run_closed_loop([make_guidance(guidance, params, **nmpc_kw) for _ in range(2)], route,
+                              source, params, duration_s=float(route.t_s[-1]), no_fly=zones)
+        if zones:
+            clear.append(no_fly_clearance(res, zones))
         vis = visible_mask(res, umap, params)
         look = truth.lookup(res.convoy_xy_m)
         res.orbit_centre_xy_m, res.orbit_height_m = look.centre_xy_m, look.height_m
@@ -52,13 +98,23 @@ def _score(params: Any, umap: Any, truth: Any, source: Any, routes: list[Any],
         flown += 1
         dist.append(m["orbit_distance_m"])
         hgt.append(m["height_m"])
+        sep.append(m["angular_separation_deg"])
+        eff_v.append(m["u_v_effort_m"])
+        eff_chi.append(m["u_chi_effort_rad"])
+        not_ok += sum(st not in ("ok", "suboptimal") for uav in res.status for st in uav)
+        ticks += sum(len(uav) for uav in res.status)
         ooc += o[0] + o[1]
         over2 += int(o[0] > 2) + int(o[1] > 2)
         both += o[2]
         routes_both += int(o[2] > 0)
     return {"routes": flown, "orbit_distance_m": float(np.nanmean(dist)),
             "height_m": float(np.nanmean(hgt)), "out_of_comm": ooc, "uav_routes_over_2": over2,
-            "both_out": both, "routes_with_both_out": routes_both}
+            "both_out": both, "routes_with_both_out": routes_both,
+            "angular_separation_deg": float(np.nanmean(sep)),
+            "u_v_effort_m": float(np.nanmean(eff_v)), "u_chi_effort_rad": float(np.nanmean(eff_chi)),
+            "fallback_ticks": not_ok, "ticks": ticks,
+            "no_fly_min_clearance_m": float(min(clear)) if clear else None,
+            "no_fly_entered_routes": sum(c < 0.0 for c in clear)}
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -85,18 +141,21 @@ def run(quick: bool) -> dict[str, Any]:
 
     no_preview = dataclasses.replace(
         params, nmpc=dataclasses.replace(params.nmpc, climb_preview_s=0.0))
-    variants: list[tuple[str, Any, float | None, str]] = [
-        ("default", params, None, "nmpc"),
-        ("no preview", no_preview, None, "nmpc"),
-        ("k = 2, no preview", no_preview, 2.0, "nmpc"),
-        ("LVFG", params, None, "lvfg"),
+    # (name, params, table k, guidance, a no-fly zone per route, NMPC keywords)
+    variants: list[tuple[str, Any, float | None, str, bool, dict[str, Any]]] = [
+        ("default", params, None, "nmpc", False, {}),
+        ("no preview", no_preview, None, "nmpc", False, {}),
+        ("k = 2, no preview", no_preview, 2.0, "nmpc", False, {}),
+        ("LVFG", params, None, "lvfg", False, {}),
+        ("default, no-fly zone", params, None, "nmpc", True, {}),
+        ("no terminal turn, no-fly zone", params, None, "nmpc", True, {"terminal_turn": False}),
     ]
     if quick:
-        variants = [variants[0], variants[3]]
+        variants = [variants[0], variants[3], variants[4]]
     out: dict[str, Any] = {"table": [], "routes": len(routes), "seeds": list(seeds),
                            "table_file": str(table), "variants": {}}
-    for name, p, k, g in variants:
-        r = _score(p, umap, truth, source(k), routes, g)
+    for name, p, k, g, nfz, kw in variants:
+        r = _score(p, umap, truth, source(k), routes, g, no_fly=nfz, **kw)
         out["variants"][name] = r
         out["table"] += [
             [f"{name}: routes flown", r["routes"], ""],
@@ -106,5 +165,12 @@ def run(quick: bool) -> dict[str, Any]:
             [f"{name}: UAV-routes with > 2 out", r["uav_routes_over_2"], ""],
             [f"{name}: both out at once", r["both_out"],
              f"samples ({r['routes_with_both_out']} routes)"],
+            [f"{name}: angular separation error", round(r["angular_separation_deg"], 1), "deg"],
+            [f"{name}: NMPC fallback ticks", r["fallback_ticks"], f"of {r['ticks']}"],
         ]
+        if nfz:
+            out["table"] += [
+                [f"{name}: routes entering the zone", r["no_fly_entered_routes"], ""],
+                [f"{name}: smallest zone clearance", round(r["no_fly_min_clearance_m"], 2), "m"],
+            ]
     return out
