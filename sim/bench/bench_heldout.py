@@ -39,7 +39,7 @@ NO_FLY_AT = 0.4  # the no-fly variant's zone sits on the orbit flown this far in
 NO_FLY_RADIUS_M = 20.0  # as Case 1's no-fly zone
 
 
-NO_FLY_START_CLEAR_M = 60.0  # ...and at least this far outside the UAVs' start positions
+NO_FLY_START_CLEAR_M = 30.0  # ...and at least this far outside the UAVs' start positions
 
 
 def no_fly_zone(route: Any, source: Any, index: int, r_d_m: float) -> Any:
