@@ -475,7 +475,17 @@ class Nmpc:
         elapsed = self._timer() - t0
         wsol, cost = y[:nw], float(y[nw])
         kkt, viol = float(y[-2]), float(y[-1])
-        if not np.all(np.isfinite(y)) or viol > 1e-4:
+        repaired = False
+        if np.all(np.isfinite(y)) and viol > 1e-4:
+            # the SQP stopped with its slacks out of step with its controls (seen with a
+            # zone active): judged by the true cost (slacks recomputed, so a zone entered is
+            # paid for in full), the iterate may still beat the shifted last plan
+            pv = z[nw : nw + npar]
+            u_it = np.clip(wsol[: NU * self._n].reshape(self._n, NU), self._u_lo, self._u_hi)
+            u_sh = self._shifted_last(inp)
+            cost = self._true_cost(u_it, pv)
+            repaired = u_sh is None or cost <= self._true_cost(u_sh, pv)
+        if not np.all(np.isfinite(y)) or (viol > 1e-4 and not repaired):
             c.failed += 1
             self._lam = None
             return self._fallback(
@@ -485,12 +495,12 @@ class Nmpc:
             c.late += 1
             return self._fallback(inp, x0, t0, f"late solve ({elapsed * 1e3:.1f} ms)")
         controls = np.clip(wsol[: NU * self._n].reshape(self._n, NU), self._u_lo, self._u_hi)
-        self._lam = y[nw + 1 : nw + 1 + nw + ng].copy()
+        self._lam = None if repaired else y[nw + 1 : nw + 1 + nw + ng].copy()
         a = nw + 1 + nw + ng
         states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
         plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=controls)
         self._last = plan
-        converged = kkt <= self._kkt_tol * (1.0 + abs(cost))
+        converged = kkt <= self._kkt_tol * (1.0 + abs(cost)) and not repaired
         status = GuidanceStatus.OK if converged else GuidanceStatus.SUBOPTIMAL
         if converged:
             c.ok += 1
@@ -505,14 +515,20 @@ class Nmpc:
             solve_time_s=solve_s,
             iterations=-1,
             cost=cost,
-            detail=f"kkt {kkt:.2g}" + ("; wrong-way recovery" if self.circulation.active else ""),
+            detail=f"kkt {kkt:.2g}" + (f"; violation {viol:.2g}, slacks recomputed: beats the "
+                                       "shifted plan" if repaired else "")
+            + ("; wrong-way recovery" if self.circulation.active else ""),
         )
 
     def cost_of(self, inp: GuidanceInput, controls: FloatArray) -> float:
         """The cost (Eq. 12 plus the soft-constraint penalties, slacks chosen optimally) of
         given controls for an input: lets a benchmark compare solvers on the same problem."""
         cen, hgt, _ = check_input(inp, self._n)
-        pv = self.pack(inp, state_vector(inp.state), cen, hgt)
+        return self._true_cost(controls, self.pack(inp, state_vector(inp.state), cen, hgt))
+
+    def _true_cost(self, controls: FloatArray, pv: FloatArray) -> float:
+        """Eq. 12 plus the penalties of controls (N, 3) for a packed parameter vector, every
+        slack at the smallest value its constraints allow."""
         n, m = self._n, self._m
         w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1), np.zeros(N_SLACK * n)])
         g_all = np.asarray(self._g_fn(w, pv)).reshape(-1)
@@ -553,12 +569,20 @@ class Nmpc:
                 return u
         return self.initial_guess(inp.radius_m)
 
+    def _shifted_last(self, inp: GuidanceInput) -> FloatArray | None:
+        """The last own plan's controls shifted to now (Eq. 39), or None."""
+        last = self._last
+        if last is None:
+            return None
+        steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
+        return shifted(last.controls, steps) if steps >= 1 else None
+
     def _fallback(self, inp: GuidanceInput, x0: FloatArray, t0: float, why: str) -> GuidanceOutput:
         c = self.counters
         last = self._last
         if last is not None:
             steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
-            u = shifted(last.controls, steps) if steps >= 1 else None
+            u = self._shifted_last(inp)
             if u is not None:
                 c.fallback_shift += 1
                 states = rollout(x0, u, self._p.uav, self._ts, self._integrator)

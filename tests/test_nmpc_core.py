@@ -140,6 +140,44 @@ def test_no_fly_slack_is_not_bought_by_the_path_angle(params, nmpc) -> None:
     assert with_zone > free + params.nmpc.mu_c  # the zone's violation is paid for
 
 
+class _StoppedSolver:
+    """The real solver, whose result is reported with its slacks out of step with its
+    controls (primal violation 0.01), as sqpmethod sometimes stops with a zone active;
+    ``controls`` replaces the iterate's controls."""
+
+    def __init__(self, fn, nu_n: int, controls=None) -> None:
+        self.fn, self.nu_n, self.controls = fn, nu_n, controls
+
+    def call(self, args):
+        import casadi as ca
+
+        y = np.array(self.fn.call(args)[0].nonzeros())
+        y[-1] = 0.01
+        if self.controls is not None:
+            y[: self.nu_n] = np.asarray(self.controls).reshape(-1)
+        return [ca.DM(y)]
+
+
+def test_a_stopped_solve_is_kept_when_it_beats_the_shifted_plan(params) -> None:
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    zone = NoFlyZone(28.3, 35.0, 12.0)  # on the orbit, 2 s ahead
+    m = Nmpc(params, backend="interpreted")
+    n = params.nmpc.horizon
+    first = m.step(_inp(params, x, no_fly=(zone,)))  # a converged plan to shift later
+    assert first.status is GuidanceStatus.OK
+    x1 = first.plan.states[1]
+    m._fn = _StoppedSolver(m._fn, 3 * n)
+    kept = m.step(_inp(params, x1, t=0.5, no_fly=(zone,)))
+    assert kept.status is GuidanceStatus.SUBOPTIMAL and "slacks recomputed" in kept.detail
+    assert m.counters.failed == 0
+    # ...and dropped for the shifted plan when its true cost is worse: full speed, a hard
+    # right turn, straight through the zone's side of the orbit
+    m._fn = _StoppedSolver(m._fn.fn, 3 * n, np.tile([30.0, -0.6, 0.15], (n, 1)))
+    dropped = m.step(_inp(params, kept.plan.states[1], t=1.0, no_fly=(zone,)))
+    assert dropped.status is GuidanceStatus.FALLBACK_SHIFT and m.counters.failed == 1
+    np.testing.assert_allclose(dropped.plan.controls[:-1], kept.plan.controls[1:])
+
+
 def test_codegen_and_interpreted_agree(params, nmpc, compiled) -> None:
     x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
     pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))
