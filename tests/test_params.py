@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 
@@ -22,6 +23,20 @@ def test_default_matches_table_one(params):
     assert params.nmpc.horizon == 6 and params.nmpc.ts_s == 0.5
     assert params.nmpc.q_r == pytest.approx(params.nmpc.p_r / params.nmpc.horizon)
     assert params.feasible.r_com_max_m == 300.0
+
+
+def test_paper_params_are_table_one_weights_and_otherwise_the_defaults(params):
+    paper = load_params(ROOT / "params" / "paper.toml")
+    w = paper.nmpc
+    assert (w.p_r, w.p_d, w.p_h, w.r_v, w.r_wchi, w.r_wgamma) == (200.0, 400.0, 2000.0, 100.0, 50.0, 10.0)
+    assert (w.q_r, w.q_d, w.q_h) == pytest.approx((w.p_r / 6, w.p_d / 6, w.p_h / 6))
+    assert w.climb_preview_s == 0.0
+    # the defaults differ from it in these NMPC settings only
+    keep = {"p_r", "q_r", "r_wchi", "climb_preview_s"}
+    assert paper.uav == params.uav and paper.tables == params.tables
+    for f in dataclasses.fields(w):
+        if f.name not in keep:
+            assert getattr(w, f.name) == getattr(params.nmpc, f.name), f.name
 
 
 def test_unknown_key_names_file_section_and_key(tmp_path):
