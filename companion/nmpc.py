@@ -561,13 +561,8 @@ class Nmpc:
 
     def _warm_start(self, inp: GuidanceInput) -> FloatArray:
         """Eq. (39) from the last own plan, else Eq. (38)."""
-        last = self._last
-        if last is not None:
-            steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
-            u = shifted(last.controls, steps) if steps >= 1 else None
-            if u is not None:
-                return u
-        return self.initial_guess(inp.radius_m)
+        u = self._shifted_last(inp)
+        return u if u is not None else self.initial_guess(inp.radius_m)
 
     def _shifted_last(self, inp: GuidanceInput) -> FloatArray | None:
         """The last own plan's controls shifted to now (Eq. 39), or None."""
