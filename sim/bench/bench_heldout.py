@@ -74,12 +74,13 @@ def _score(params: Any, umap: Any, truth: Any, source: Any, routes: list[Any],
     from sim.scenarios import make_guidance, no_fly_clearance
 
     dist, hgt, ooc, over2, both, routes_both, flown = [], [], 0, 0, 0, 0, 0
-    sep, eff_v, eff_chi, not_ok, ticks, clear = [], [], [], 0, 0, []
+    sep, eff_v, eff_chi, not_ok, ticks = [], [], [], 0, 0
+    clear: list[float] = []
     for i, rows in enumerate(routes):
         route = ConvoyRoute(t_s=rows[:, 0], xy_m=rows[:, 1:], name=f"r{i}")
         if not bool(source.lookup(route.xy_m[:1]).valid[0]):
             continue  # the table has no orbit at the start: nowhere to place the UAVs
-        zones = ()
+        zones: tuple[Any, ...] = ()
         if no_fly:
             zone = no_fly_zone(route, source, i, params.orbit.r_d_m)
             if zone is None:
@@ -88,7 +89,9 @@ def _score(params: Any, umap: Any, truth: Any, source: Any, routes: list[Any],
         res = run_closed_loop([make_guidance(guidance, params, **nmpc_kw) for _ in range(2)], route,
                               source, params, duration_s=float(route.t_s[-1]), no_fly=zones)
         if zones:
-            clear.append(no_fly_clearance(res, zones))
+            c = no_fly_clearance(res, zones)
+            assert c is not None  # (None only without zones)
+            clear.append(c)
         vis = visible_mask(res, umap, params)
         look = truth.lookup(res.convoy_xy_m)
         res.orbit_centre_xy_m, res.orbit_height_m = look.centre_xy_m, look.height_m
