@@ -564,33 +564,35 @@ class Nmpc:
         u = self._shifted_last(inp)
         return u if u is not None else self.initial_guess(inp.radius_m)
 
+    def _steps_since_last(self, inp: GuidanceInput) -> int | None:
+        """Whole ticks since the last own plan, or None without one."""
+        last = self._last
+        return None if last is None else int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
+
     def _shifted_last(self, inp: GuidanceInput) -> FloatArray | None:
         """The last own plan's controls shifted to now (Eq. 39), or None."""
-        last = self._last
-        if last is None:
+        steps = self._steps_since_last(inp)
+        if self._last is None or steps is None or steps < 1:
             return None
-        steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
-        return shifted(last.controls, steps) if steps >= 1 else None
+        return shifted(self._last.controls, steps)
 
     def _fallback(self, inp: GuidanceInput, x0: FloatArray, t0: float, why: str) -> GuidanceOutput:
         c = self.counters
-        last = self._last
-        if last is not None:
-            steps = int(round((inp.state.stamp_s - last.stamp_s) / self._ts))
-            u = self._shifted_last(inp)
-            if u is not None:
-                c.fallback_shift += 1
-                states = rollout(x0, u, self._p.uav, self._ts, self._integrator)
-                plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=u)
-                dt = self._timer() - t0
-                c.solve_time_s.append(dt)
-                return GuidanceOutput(
-                    plan=plan,
-                    command=command_from_plan(states, u),
-                    status=GuidanceStatus.FALLBACK_SHIFT,
-                    solve_time_s=dt,
-                    detail=f"{why}; last plan shifted {steps} step(s)",
-                )
+        u = self._shifted_last(inp)
+        if u is not None:
+            steps = self._steps_since_last(inp)
+            c.fallback_shift += 1
+            states = rollout(x0, u, self._p.uav, self._ts, self._integrator)
+            plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=u)
+            dt = self._timer() - t0
+            c.solve_time_s.append(dt)
+            return GuidanceOutput(
+                plan=plan,
+                command=command_from_plan(states, u),
+                status=GuidanceStatus.FALLBACK_SHIFT,
+                solve_time_s=dt,
+                detail=f"{why}; last plan shifted {steps} step(s)",
+            )
         out = self._lvfg.step(inp)
         dt = self._timer() - t0
         c.solve_time_s.append(dt)

@@ -56,7 +56,9 @@ def no_fly_zone(route: Any, source: Any, index: int, r_d_m: float) -> Any:
     first = source.lookup(route.xy_m[:1])
     if not (bool(look.valid[0]) and bool(first.valid[0])):
         return None
-    starts = first.centre_xy_m[0] + r_d_m * np.array([[1.0, 0.0], [-1.0, 0.0]])
+    from sim.kinematic import initial_states  # where run_closed_loop places the UAVs
+
+    starts = np.array([x[:2] for x in initial_states(first.centre_xy_m[0], 0.0, r_d_m, 1.0)])
     rng = np.random.default_rng(1000 + index)
     for _ in range(20):
         bearing = rng.uniform(0.0, 2.0 * np.pi)
