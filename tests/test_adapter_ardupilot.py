@@ -11,6 +11,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused, make_adapter
+from companion.adapters.ardupilot import loiter_radius_m
 from companion.adapters.base import BankSlew, quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
@@ -168,10 +169,30 @@ def test_hold_repositions_at_the_orbit_centre(params):
     (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     lat, lon, alt_mm = ORIGIN.enu_to_mavlink((150.0, -60.0, 90.0))
     assert (rep[7], rep[8]) == (lat, lon) and rep[9] == pytest.approx(alt_mm / 1000)
-    assert rep[4] == mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE and rep[5] == 45.0 - 16.0
+    # r_d - 16 = 29 m would need a 54.5 deg bank at the 20 m/s it keeps: the 50 deg turn's radius
+    turn_20 = 20.0 ** 2 / (9.80665 * math.tan(math.radians(params.envelope.bank_max_deg)))
+    assert rep[4] == mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+    assert rep[5] == pytest.approx(turn_20) and turn_20 > 45.0 - 16.0
     assert ad.stream(state(), 14.0) == []  # nothing more after handing back
     with pytest.raises(CommandRefused):
         ad.hold(Orbit(float("nan"), 0.0, 90.0, 45.0), state(), 12.0)
+
+
+@pytest.mark.parametrize(("speed", "radius"), [(14.0, 45.0 - 16.0), (20.0, 34.23), (24.0, 49.29),
+                                               (None, 34.23)])
+def test_the_hold_radius_follows_the_speed_it_keeps(params, speed, radius):
+    """ArduPlane keeps the last speed sent in its loiter (None: none sent since engaging, so
+    v0, 20 m/s); the radius is the orbit's less 16 m but never a tighter turn than 50 deg."""
+    port = RecordingPort()
+    ad = ArduPlaneAdapter(port, params, ORIGIN)
+    if speed is not None:
+        ad.command(GuidanceCommand(speed, 0.0, 0.0, 0.0), state(), 10.0)
+    ad.release()  # the speed survives a release: ArduPlane still flies it
+    ad.hold(Orbit(150.0, -60.0, 90.0, 45.0), state(), 11.0)
+    (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
+    assert rep[5] == pytest.approx(radius, abs=0.01)
+    assert loiter_radius_m(20.0, 10.0, 50.0) == 20.0  # never below 20 m
+    assert loiter_radius_m(45.0, 24.0, 60.0) == pytest.approx(576 / (9.80665 * math.sqrt(3)))
 
 
 def test_over_real_udp_the_autopilot_sees_the_right_messages(params):

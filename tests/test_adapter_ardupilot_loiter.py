@@ -19,7 +19,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused
-from companion.adapters.ardupilot import LOITER_ACK_TIMEOUT_S
+from companion.adapters.ardupilot import LOITER_ACK_TIMEOUT_S, loiter_radius_m
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
 from companion.frames import GeoOrigin
@@ -71,7 +71,8 @@ def test_what_the_reposition_carries(params):
     assert frame == mav.MAV_FRAME_GLOBAL and (x, y) == (lat, lon)
     assert z == pytest.approx(alt_mm / 1000) and z == pytest.approx(ORIGIN.alt_m + 90.0, abs=0.01)
     assert p2 == 0.0  # never the mode-change flag: a pilot who left GUIDED keeps his mode
-    assert p3 == 45.0 - 16.0 and p4 < 0  # the hold's radius, counter-clockwise
+    # the hold's radius at v0 (no speed sent yet), counter-clockwise
+    assert p3 == pytest.approx(loiter_radius_m(45.0, params.uav.v0_m_s, 50.0)) and p4 < 0
     assert p1 == -1.0  # ArduPlane ignores the speed field
     assert [s.kind for s in sent] == ["guided_loiter"] and ad.loiter_counts["sent"] == 1
 
@@ -86,6 +87,28 @@ def test_sent_on_the_period_and_when_the_orbit_moves(params):
     assert ad.keep_loiter(ORBIT, 15.0) != []  # the period
     assert ad.keep_loiter(dataclasses.replace(ORBIT, centre_y_m=-59.0), 15.5) != []  # 21 m
     assert ad.keep_loiter(dataclasses.replace(ORBIT, centre_y_m=-45.0), 16.0) == []  # 14 m
+
+
+def test_a_faster_speed_re_sends_it_at_once_with_a_wider_radius(params):
+    """A dead companion must leave a circle ArduPlane can fly at the speed it keeps: a speed
+    that needs a wider radius (more than 1 m) re-sends the point within the period, a slower
+    one waits for the period."""
+    port = AckPort()
+    ad = ArduPlaneAdapter(port, params, ORIGIN)
+    ad.engage(state(), 9.0)
+    ad.aim_loiter(ORBIT)
+
+    def radii(v: float, t: float) -> list[float]:
+        port.calls.clear()
+        ad.command(GuidanceCommand(v, 0.0, 0.0, 0.0), state(), t)
+        return [c[5] for c in port.of("command_int", REPO)]
+
+    assert radii(20.0, 10.0) == [pytest.approx(34.23, abs=0.01)]
+    assert radii(20.2, 10.5) == []  # 0.7 m wider: not worth a message
+    assert radii(24.0, 11.0) == [pytest.approx(49.29, abs=0.01)]
+    assert radii(18.0, 11.5) == []  # narrower: on the period
+    assert radii(18.0, 16.0) == [pytest.approx(loiter_radius_m(45.0, 18.0, 50.0))]
+    assert radii(50.0, 16.5) == [pytest.approx(loiter_radius_m(45.0, 30.0, 50.0))]  # clamped
 
 
 def test_height_change_triggers_and_move_zero_is_period_only(params):

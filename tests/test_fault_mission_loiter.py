@@ -2,11 +2,12 @@
 
 One real multi-process Case 1 mission (Zenoh router, JSBSim world with the emulated ArduPlane,
 relay-gcs convoy, two relay-companion run with the NMPC): uav1's companion is SIGKILLed at
-24 s and stays dead until 42 s of the 44 s mission (``--fault uav1@24+18``). While it
+24 s and stays dead until 56 s of the 58 s mission (``--fault uav1@24+32``). While it
 commanded, it kept ArduPlane's own GUIDED loiter point on its current orbit
-(``companion.guided_loiter_period_s``); after GUIDED_TIMEOUT ArduPlane flies to that point and
-circles it, within radio range of the convoy, instead of heading for the point where GUIDED
-was entered at the start of the mission (the parking point), as it did before.
+(``companion.guided_loiter_period_s``), at a radius ArduPlane can turn at the speed it keeps
+(``loiter_radius_m``); after GUIDED_TIMEOUT ArduPlane flies to that point and circles it,
+within radio range of the convoy, instead of heading for the point where GUIDED was entered at
+the start of the mission (the parking point), as it did before.
 
 Asserted on uav1's tick log (the loiter point it last aimed at), the world's ground truth and
 the companion's process log (no refusal of the loiter point).
@@ -22,12 +23,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from companion.adapters.ardupilot import loiter_radius_m
 from sim.mission import MissionConfig, MissionRun, run_mission
 from sim.mission_faults import KillRestart
 from tests.deploy_support import route_area_table
 
-DURATION_S = 44.0
-KILL = KillRestart("uav1", 24.0, 18.0)
+DURATION_S = 58.0
+KILL = KillRestart("uav1", 24.0, 32.0)
+SETTLE_S = 20.0  # from the kill: GUIDED_TIMEOUT, the flight over and the capture
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +71,12 @@ def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun
     a = aims[-1][1]
     cx, cy, _ = (float(v) for v in home.mavlink_to_enu(int(a["lat_e7"]), int(a["lon_e7"]), 0))
     assert math.hypot(cx - ox, cy - oy) <= cp.guided_loiter_move_m + 1.0  # ~the last orbit
-    assert a["radius_m"] == pytest.approx(run.params.orbit.r_d_m - 16.0)
+    # its radius: r_d - 16 m, but never a tighter turn than the envelope's bank allows at the
+    # speed the companion was sending (ArduPlane keeps it in the loiter)
+    v_sent = next(x["airspeed_m_s"] for r in reversed(rows) for x in r.get("sent", [])
+                  if x["kind"] == "change_speed" and r["t"] <= aims[-1][0])
+    assert a["radius_m"] == pytest.approx(
+        loiter_radius_m(run.params.orbit.r_d_m, v_sent, run.params.envelope.bank_max_deg), abs=0.01)
     # ArduPlane keeps the last GUIDED_CHANGE_ALTITUDE target (guided_state survives; the
     # reposition's altitude is only used without one): the height it was flying at + lead
     z_last = next(x["target_z_m"] for r in reversed(rows) for x in r.get("sent", [])
@@ -85,7 +93,7 @@ def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun
     truth0 = json.loads(run.logs["truth"].read_text().splitlines()[0])
     park = next((v["x"], v["y"]) for v in truth0["v"] if v["id"] == sid)  # GUIDED entered
     window = [row for t, row in zip(s.t_s, s.uav[sid], strict=True)
-              if KILL.at_s + 10.0 <= t <= KILL.up_s]
+              if KILL.at_s + SETTLE_S <= t <= KILL.up_s]
     assert len(window) >= 12
     d_orbit = [math.hypot(row[0] - cx, row[1] - cy) for row in window]
     heights = [row[2] for row in window]
@@ -99,19 +107,21 @@ def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun
           f"{math.hypot(cx - ox, cy - oy):.1f} m from the last orbit ({ox:.0f}, {oy:.0f}, "
           f"{oh:.0f}) m; parking point ({park[0]:.0f}, {park[1]:.0f}) m, "
           f"{math.hypot(park[0] - cx, park[1] - cy):.0f} m from it; "
-          f"{KILL.at_s + 10:.0f}-{KILL.up_s:.0f} s (kill at {KILL.at_s:.0f} s): distance to the "
+          f"{KILL.at_s + SETTLE_S:.0f}-{KILL.up_s:.0f} s (kill at {KILL.at_s:.0f} s): distance to the "
           f"loiter point {min(d_orbit):.1f}-{max(d_orbit):.1f} m, circle flown: centre "
           f"{math.hypot(fx - cx, fy - cy):.1f} m from the loiter point and "
           f"{math.hypot(fx - park[0], fy - park[1]):.0f} m from the parking point, radius "
           f"{fr:.1f} m; height {min(heights):.1f}-{max(heights):.1f} m (last altitude target "
           f"{z_last:.1f} m, last orbit {oh:.0f} m); {len(aims)} loiter points sent; "
-          f"modes {sorted(modes)}")
+          f"modes {sorted(modes)}; loiter radius {a['radius_m']:.1f} m at {v_sent:.1f} m/s")
     assert modes == {"GUIDED"}  # stays in GUIDED (no mode change was ever asked)
-    # circling the loiter point. Commanded r_d - 16 m = 29 m (the hand-back's radius: real
-    # ArduPlane flew ~16 m wide); at 20 m/s that needs a 55 deg bank, so the emulated L1
-    # loiter saturates at the bank limit and flies a wider, offset circle (~60 m)
-    assert max(d_orbit) < 80.0, d_orbit
-    assert math.hypot(fx - cx, fy - cy) < 35.0 and 20.0 < fr < 80.0, (fx, fy, fr)
+    # circling the loiter point, settled, at about the radius sent. (With r_d - 16 = 29 m
+    # whatever the speed, the emulated L1 loiter saturated at the bank limit and flew a
+    # circle 19-48 m off the point; the 24 s kill catches uav1 crossing the orbit's centre,
+    # so the capture swings out to ~100 m before it settles: hence SETTLE_S)
+    r_sent = a["radius_m"]
+    assert max(d_orbit) < r_sent + 15.0 and min(d_orbit) > r_sent - 5.0, (r_sent, d_orbit)
+    assert math.hypot(fx - cx, fy - cy) < 10.0 and r_sent - 5.0 < fr < r_sent + 15.0, (fx, fy, fr)
     assert abs(sum(heights) / len(heights) - z_last) < 5.0
     # and not the parking point (the old behaviour: a WP_LOITER_RAD circle about it)
     assert math.hypot(park[0] - cx, park[1] - cy) > 60.0  # (the geometry tells them apart)

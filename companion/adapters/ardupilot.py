@@ -27,8 +27,9 @@
   command then sends it first, before its own messages, via ``keep_loiter``; a refused
   command sends nothing at all): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT, param2 = 0: never a mode change) at the
   current orbit's centre and height (clamped to [orbit] h_min_m..h_max_m), radius as the
-  hold's, counter-clockwise, every ``companion.guided_loiter_period_s`` and when the orbit
-  moved more than ``companion.guided_loiter_move_m``. While commanding nothing changes (in
+  hold's for the speed this command sends, counter-clockwise, every
+  ``companion.guided_loiter_period_s``, when the orbit moved more than
+  ``companion.guided_loiter_move_m`` and when a faster speed needs a wider radius. While commanding nothing changes (in
   GUIDED ArduPlane keeps the roll override, the speed and the altitude targets: Plane::set_mode
   returns at once, set_guided_WP touches no guided_state; it cancels a CHANGE_HEADING target,
   which the same tick's command re-sends); when the companion dies, ArduPlane flies to that
@@ -36,8 +37,10 @@
   by the source; one message). ACKs are checked on the next calls: a refusal or no ACK in
   3 s is logged and counted (``loiter_counts``), never raised. docs/reliability.md.
 - hold (hand back): ``MAV_CMD_DO_REPOSITION`` (COMMAND_INT only) at the orbit centre,
-  radius r_d less ArduPlane's measured ~16 m overshoot, counter-clockwise (param4 < 0) like the
-  NMPC's orbits; ArduPlane then loiters there on its own in GUIDED.
+  radius r_d less ArduPlane's measured ~16 m overshoot but at least the turn radius of the
+  speed it keeps at the envelope's bank (:func:`loiter_radius_m`; the guided loiter point's
+  too), counter-clockwise (param4 < 0) like the NMPC's orbits; ArduPlane then loiters there
+  on its own in GUIDED.
 """
 
 from __future__ import annotations
@@ -77,7 +80,18 @@ TYPE_MASK_ROLL_ONLY = 198  # ignore body rates, throttle; attitude bits -> roll 
 TYPE_MASK_ROLL_PITCH = 196
 TYPE_MASK_PITCH_ONLY = 197
 REPOSITION_RADIUS_OVERSHOOT_M = 16.0
+REPOSITION_RADIUS_MIN_M = 20.0
 LOITER_ACK_TIMEOUT_S = 3.0  # a guided loiter point with no COMMAND_ACK this long: counted
+LOITER_RADIUS_GROW_M = 1.0  # the loiter point is re-sent at once when its radius must grow more
+
+
+def loiter_radius_m(orbit_radius_m: float, airspeed_m_s: float, bank_max_deg: float) -> float:
+    """The radius handed to ArduPlane's own loiter: the orbit's less the ~16 m real ArduPlane
+    flew wide, but never below the turn its kept airspeed allows at the envelope's bank,
+    v^2 / (g tan bank_max): ArduPlane's L1 loiter (NAVL1_LIM_BANK 0, the default) takes any
+    radius, saturates at ROLL_LIMIT_DEG and circles off the point (sim/autopilot, measured)."""
+    turn_m = airspeed_m_s ** 2 / (G_M_S2 * math.tan(math.radians(bank_max_deg)))
+    return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, turn_m, REPOSITION_RADIUS_MIN_M)
 TURNS = ("roll", "heading")
 CLIMBS = ("altitude", "pitch")
 
@@ -137,7 +151,9 @@ class ArduPlaneAdapter:
         self.loiter_counts = {"sent": 0, "accepted": 0, "refused": 0, "no_ack": 0,
                               "invalid": 0}
         self._acks = port if isinstance(port, AckSource) else None
-        self._loiter_last: tuple[float, float, float, float] | None = None  # x, y, z, time
+        # x, y, z, time, radius of the last loiter point sent
+        self._loiter_last: tuple[float, float, float, float, float] | None = None
+        self._kept_airspeed_m_s: float | None = None  # the speed ArduPlane keeps (last sent)
         self._loiter_pending: tuple[float, tuple[int, float] | None] | None = None
         self._loiter_orbit: Orbit | None = None  # aimed at by the loop for the next command
 
@@ -150,6 +166,7 @@ class ArduPlaneAdapter:
         self.loop.reset()
         self.slew.start()
         self._last_speed = None
+        self._kept_airspeed_m_s = None  # a mode change resets ArduPlane's guided targets
         self._override = None
         self._loiter_last = None  # the first commanding tick aims the loiter point at once
         return []
@@ -180,7 +197,9 @@ class ArduPlaneAdapter:
             raise
         out: list[Sent] = []
         if self._loiter_orbit is not None:  # first: DO_REPOSITION cancels CHANGE_HEADING
-            out.extend(self.keep_loiter(self._loiter_orbit, now_s))
+            ev = self.params.envelope  # its radius fits the speed this command keeps
+            v_keep = min(max(cmd.airspeed_m_s, ev.airspeed_min_m_s), ev.airspeed_max_m_s)
+            out.extend(self.keep_loiter(self._loiter_orbit, now_s, v_keep))
         out.extend(self._speed(cmd.airspeed_m_s, now_s))
         v = max(state.airspeed_m_s, self.params.envelope.airspeed_min_m_s)
         w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
@@ -231,6 +250,7 @@ class ArduPlaneAdapter:
         self.port.command_int(mav.MAV_CMD_GUIDED_CHANGE_SPEED, mav.MAV_FRAME_GLOBAL,
                               float(mav.SPEED_TYPE_AIRSPEED), v, 0.0)
         self._last_speed = (v, now_s)
+        self._kept_airspeed_m_s = v
         return [Sent("change_speed", {"airspeed_m_s": v}, tuple(clamped))]
 
     def _send_override(self, now_s: float, clamped: list[str],
@@ -260,20 +280,33 @@ class ArduPlaneAdapter:
         """The orbit the next command keeps ArduPlane's loiter point on (None: none)."""
         self._loiter_orbit = orbit
 
-    def keep_loiter(self, orbit: Orbit, now_s: float) -> list[Sent]:
+    def _hold_radius_m(self, orbit: Orbit, airspeed_m_s: float | None) -> float:
+        if airspeed_m_s is None or not math.isfinite(airspeed_m_s):
+            airspeed_m_s = self._kept_airspeed_m_s
+        if airspeed_m_s is None:
+            airspeed_m_s = self.params.uav.v0_m_s  # ArduPlane's cruise, near enough
+        return loiter_radius_m(orbit.radius_m, airspeed_m_s, self.params.envelope.bank_max_deg)
+
+    def keep_loiter(self, orbit: Orbit, now_s: float,
+                    airspeed_m_s: float | None = None) -> list[Sent]:
         """While commanding: ArduPlane's own GUIDED loiter point follows the current orbit
         (DO_REPOSITION without the mode-change flag), so a dead companion leaves the aircraft
-        circling the last orbit after GUIDED_TIMEOUT. Never raises: a bad orbit is counted
-        (``invalid``) and nothing is sent."""
+        circling the last orbit after GUIDED_TIMEOUT, at a radius it can turn at the speed it
+        keeps (``airspeed_m_s``; None: the last one sent, else v0; :func:`loiter_radius_m`).
+        Re-sent on the period, when the orbit moved, and at once when a faster speed needs a
+        wider circle. Never raises: a bad orbit is counted (``invalid``) and nothing is
+        sent."""
         if self.loiter_period_s <= 0.0:
             return []
         self._check_loiter_ack(now_s)
+        radius = self._hold_radius_m(orbit, airspeed_m_s)
         last = self._loiter_last
         if last is not None and math.isfinite(now_s):
             moved = math.hypot(orbit.centre_x_m - last[0], orbit.centre_y_m - last[1])
             moved = max(moved, abs(orbit.height_m - last[2]))
             if now_s - last[3] < self.loiter_period_s and not (
-                    self.loiter_move_m > 0.0 and moved > self.loiter_move_m):
+                    self.loiter_move_m > 0.0 and moved > self.loiter_move_m) and not (
+                    radius > last[4] + LOITER_RADIUS_GROW_M):
                 return []
         clamped: list[str] = []
         try:
@@ -287,12 +320,11 @@ class ArduPlaneAdapter:
             if self.loiter_counts["invalid"] == 1:
                 log.warning("guided loiter point not sent: %s (further ones only counted)", exc)
             return []
-        radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)
         before = self._ack_key()
         self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL,
                               -1.0, 0.0, radius, -1.0, lat, lon, alt_m)
         self.loiter_counts["sent"] += 1
-        self._loiter_last = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, now_s)
+        self._loiter_last = (orbit.centre_x_m, orbit.centre_y_m, orbit.height_m, now_s, radius)
         if self._acks is not None and self._loiter_pending is None:
             self._loiter_pending = (now_s, before)  # else the oldest unanswered one's clock runs
         self._last_speed = None  # re-sent by this tick's command (defensive; ArduPlane keeps it)
@@ -329,10 +361,11 @@ class ArduPlaneAdapter:
                             "(%d so far)", LOITER_ACK_TIMEOUT_S, self.loiter_counts["no_ack"])
 
     def hold(self, orbit: Orbit, state: VehicleState | None, now_s: float) -> list[Sent]:
-        """Hand back: ArduPlane loiters at the last orbit centre by itself (DO_REPOSITION)."""
+        """Hand back: ArduPlane loiters at the last orbit centre by itself (DO_REPOSITION),
+        at a radius it can turn at the speed last sent (it keeps it; :func:`loiter_radius_m`)."""
         self.release()
         lat, lon, alt_m = hold_target(self.origin, orbit)
-        radius = max(orbit.radius_m - REPOSITION_RADIUS_OVERSHOOT_M, 20.0)
+        radius = self._hold_radius_m(orbit, None)
         self.port.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL,
                               -1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), radius, -1.0,
                               lat, lon, alt_m)
