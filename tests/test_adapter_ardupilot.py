@@ -12,7 +12,7 @@ from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused, make_adapter
 from companion.adapters.ardupilot import loiter_radius_m
-from companion.adapters.base import BankSlew, quaternion_to_euler
+from companion.adapters.base import BankSlew, Envelope, quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
 from companion.mavlink_link import MavlinkLink, parse_connection
@@ -191,8 +191,12 @@ def test_the_hold_radius_follows_the_speed_it_keeps(params, speed, radius):
     ad.hold(Orbit(150.0, -60.0, 90.0, 45.0), state(), 11.0)
     (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     assert rep[5] == pytest.approx(radius, abs=0.01)
-    assert loiter_radius_m(20.0, 10.0, 50.0) == 20.0  # never below 20 m
-    assert loiter_radius_m(45.0, 24.0, 60.0) == pytest.approx(576 / (9.80665 * math.sqrt(3)))
+    assert loiter_radius_m(20.0, 10.0) == 20.0  # never below 20 m
+    assert loiter_radius_m(45.0, 12.0) == 29.0 and loiter_radius_m(45.0, 41.0) == 41.0
+    env = Envelope(params.envelope)  # 50 deg, 12-30 m/s
+    assert env.turn_radius_m(24.0) == pytest.approx(576 / (9.80665 * math.tan(math.radians(50))))
+    assert env.turn_radius_m(60.0) == env.turn_radius_m(30.0)  # the envelope's airspeeds
+    assert env.turn_radius_m(float("-inf")) == env.turn_radius_m(12.0)
 
 
 def test_over_real_udp_the_autopilot_sees_the_right_messages(params):

@@ -20,6 +20,7 @@ from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused
 from companion.adapters.ardupilot import LOITER_ACK_TIMEOUT_S, loiter_radius_m
+from companion.adapters.base import Envelope
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
 from companion.frames import GeoOrigin
@@ -72,7 +73,7 @@ def test_what_the_reposition_carries(params):
     assert z == pytest.approx(alt_mm / 1000) and z == pytest.approx(ORIGIN.alt_m + 90.0, abs=0.01)
     assert p2 == 0.0  # never the mode-change flag: a pilot who left GUIDED keeps his mode
     # the hold's radius at v0 (no speed sent yet), counter-clockwise
-    assert p3 == pytest.approx(loiter_radius_m(45.0, params.uav.v0_m_s, 50.0)) and p4 < 0
+    assert p3 == pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(params.uav.v0_m_s))) and p4 < 0
     assert p1 == -1.0  # ArduPlane ignores the speed field
     assert [s.kind for s in sent] == ["guided_loiter"] and ad.loiter_counts["sent"] == 1
 
@@ -107,8 +108,8 @@ def test_a_faster_speed_re_sends_it_at_once_with_a_wider_radius(params):
     assert radii(20.2, 10.5) == []  # 0.7 m wider: not worth a message
     assert radii(24.0, 11.0) == [pytest.approx(49.29, abs=0.01)]
     assert radii(18.0, 11.5) == []  # narrower: on the period
-    assert radii(18.0, 16.0) == [pytest.approx(loiter_radius_m(45.0, 18.0, 50.0))]
-    assert radii(50.0, 16.5) == [pytest.approx(loiter_radius_m(45.0, 30.0, 50.0))]  # clamped
+    assert radii(18.0, 16.0) == [pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(18.0)))]
+    assert radii(50.0, 16.5) == [pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(30.0)))]  # clamped
 
 
 def test_height_change_triggers_and_move_zero_is_period_only(params):

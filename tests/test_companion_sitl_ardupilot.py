@@ -10,6 +10,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.adapters.ardupilot import loiter_radius_m
+from companion.adapters.base import Envelope
 from companion.supervisor import State
 from tests._companion_peer import make_table
 from tests._companion_sitl import sitl
@@ -80,7 +81,7 @@ def test_stale_track_hold_then_hand_back_then_recover(params, table):
         # the radius: r_d - 16 m, but a turn ArduPlane can fly at the speed it keeps (50 deg)
         v_kept = s.vehicle.p.g.airspeed_target
         assert v_kept is not None
-        r_kept = loiter_radius_m(held.radius_m, v_kept, params.envelope.bank_max_deg)
+        r_kept = loiter_radius_m(held.radius_m, Envelope(params.envelope).turn_radius_m(v_kept))
         assert lt.ccw and lt.radius_m == pytest.approx(r_kept, abs=0.01)
         assert lt.radius_m >= held.radius_m - 16.0
         assert s.vehicle.p.mode_name(s.vehicle.mode) == "GUIDED"

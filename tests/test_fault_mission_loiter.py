@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from companion.adapters.ardupilot import loiter_radius_m
+from companion.adapters.base import Envelope
 from sim.mission import MissionConfig, MissionRun, run_mission
 from sim.mission_faults import KillRestart
 from tests.deploy_support import route_area_table
@@ -76,7 +77,8 @@ def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun
     v_sent = next(x["airspeed_m_s"] for r in reversed(rows) for x in r.get("sent", [])
                   if x["kind"] == "change_speed" and r["t"] <= aims[-1][0])
     assert a["radius_m"] == pytest.approx(
-        loiter_radius_m(run.params.orbit.r_d_m, v_sent, run.params.envelope.bank_max_deg), abs=0.01)
+        loiter_radius_m(run.params.orbit.r_d_m, Envelope(run.params.envelope).turn_radius_m(v_sent)),
+        abs=0.01)
     # ArduPlane keeps the last GUIDED_CHANGE_ALTITUDE target (guided_state survives; the
     # reposition's altitude is only used without one): the height it was flying at + lead
     z_last = next(x["target_z_m"] for r in reversed(rows) for x in r.get("sent", [])

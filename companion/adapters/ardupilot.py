@@ -85,13 +85,14 @@ LOITER_ACK_TIMEOUT_S = 3.0  # a guided loiter point with no COMMAND_ACK this lon
 LOITER_RADIUS_GROW_M = 1.0  # the loiter point is re-sent at once when its radius must grow more
 
 
-def loiter_radius_m(orbit_radius_m: float, airspeed_m_s: float, bank_max_deg: float) -> float:
+def loiter_radius_m(orbit_radius_m: float, turn_radius_m: float) -> float:
     """The radius handed to ArduPlane's own loiter: the orbit's less the ~16 m real ArduPlane
-    flew wide, but never below the turn its kept airspeed allows at the envelope's bank,
-    v^2 / (g tan bank_max): ArduPlane's L1 loiter (NAVL1_LIM_BANK 0, the default) takes any
-    radius, saturates at ROLL_LIMIT_DEG and circles off the point (sim/autopilot, measured)."""
-    turn_m = airspeed_m_s ** 2 / (G_M_S2 * math.tan(math.radians(bank_max_deg)))
-    return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, turn_m, REPOSITION_RADIUS_MIN_M)
+    flew wide, but never below the tightest turn at the airspeed it keeps
+    (``Envelope.turn_radius_m``): ArduPlane's L1 loiter (NAVL1_LIM_BANK 0, the default) takes
+    any radius, saturates at ROLL_LIMIT_DEG and circles off the point (measured on the
+    emulator, docs/reliability.md)."""
+    return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, turn_radius_m,
+               REPOSITION_RADIUS_MIN_M)
 TURNS = ("roll", "heading")
 CLIMBS = ("altitude", "pitch")
 
@@ -197,9 +198,8 @@ class ArduPlaneAdapter:
             raise
         out: list[Sent] = []
         if self._loiter_orbit is not None:  # first: DO_REPOSITION cancels CHANGE_HEADING
-            ev = self.params.envelope  # its radius fits the speed this command keeps
-            v_keep = min(max(cmd.airspeed_m_s, ev.airspeed_min_m_s), ev.airspeed_max_m_s)
-            out.extend(self.keep_loiter(self._loiter_orbit, now_s, v_keep))
+            # its radius fits the speed this command sends
+            out.extend(self.keep_loiter(self._loiter_orbit, now_s, cmd.airspeed_m_s))
         out.extend(self._speed(cmd.airspeed_m_s, now_s))
         v = max(state.airspeed_m_s, self.params.envelope.airspeed_min_m_s)
         w_eff = self.loop.effective(cmd.turn_rate_rad_s, state.turn_rate_rad_s, now_s)
@@ -285,7 +285,7 @@ class ArduPlaneAdapter:
             airspeed_m_s = self._kept_airspeed_m_s
         if airspeed_m_s is None:
             airspeed_m_s = self.params.uav.v0_m_s  # ArduPlane's cruise, near enough
-        return loiter_radius_m(orbit.radius_m, airspeed_m_s, self.params.envelope.bank_max_deg)
+        return loiter_radius_m(orbit.radius_m, self.envelope.turn_radius_m(airspeed_m_s))
 
     def keep_loiter(self, orbit: Orbit, now_s: float,
                     airspeed_m_s: float | None = None) -> list[Sent]:

@@ -165,6 +165,12 @@ class Envelope:
             self._count("height")
         return out
 
+    def turn_radius_m(self, airspeed_m_s: float) -> float:
+        """The tightest circle at this airspeed (clamped to the envelope's) and the envelope's
+        bank: v^2 / (g tan bank_max)."""
+        v = min(max(airspeed_m_s, self.p.airspeed_min_m_s), self.p.airspeed_max_m_s)
+        return v * v / (9.80665 * math.tan(math.radians(self.p.bank_max_deg)))
+
     def lateral_accel(self, a_m_s2: float, clamped: list[str]) -> float:
         self.check(lateral_accel=a_m_s2)
         lim = 9.80665 * math.tan(math.radians(self.p.bank_max_deg))
