@@ -108,7 +108,11 @@ def test_no_fly_zone_is_never_entered(params) -> None:
 def test_no_fly_zone_past_the_horizon_is_not_a_trap(params) -> None:
     """A zone met while the orbit drops 50 m: the 3 s horizon alone let the UAV fly into a
     corner from which no turn missed the zone (found on held-out routes with a zone,
-    ``python -m sim.bench heldout``); the terminal safe turn keeps a way out."""
+    ``python -m sim.bench heldout``); the terminal safe turn keeps a way out. Flown with
+    Table I's radius and turn weights, with which the scenario is a trap (the defaults' 3x
+    radius weight happens to steer clear of this one)."""
+    params = dataclasses.replace(params, nmpc=dataclasses.replace(
+        params.nmpc, p_r=200.0, q_r=200.0 / 6, r_wchi=50.0))
     zone = NoFlyZone(120.0, 45.0, 20.0)
     src = SyntheticOrbitSource(80.0, height_step_m=-50.0, step_x_m=60.0)
     x0 = initial_states(np.zeros(2), 80.0, 45.0, 20.0, (math.pi / 2, -math.pi / 2))

@@ -31,9 +31,11 @@ def test_paper_params_are_table_one_weights_and_otherwise_the_defaults(params):
     assert (w.p_r, w.p_d, w.p_h, w.r_v, w.r_wchi, w.r_wgamma) == (200.0, 400.0, 2000.0, 100.0, 50.0, 10.0)
     assert (w.q_r, w.q_d, w.q_h) == pytest.approx((w.p_r / 6, w.p_d / 6, w.p_h / 6))
     assert w.climb_preview_s == 0.0
-    # the defaults differ from it in these NMPC settings only (session 5 measured 3x radius
-    # and 1/5 turn weights, docs/guidance.md, "Weights": not adopted yet)
-    keep = {"climb_preview_s"}
+    # the defaults differ from it in these NMPC settings only: the climb preview, 3x radius
+    # weights and 1/5 of the turn-rate effort (docs/guidance.md, "Weights", session 6)
+    keep = {"climb_preview_s", "p_r", "q_r", "r_wchi"}
+    d = params.nmpc
+    assert (d.p_r, d.q_r, d.r_wchi) == pytest.approx((3 * w.p_r, 3 * w.q_r, w.r_wchi / 5))
     assert paper.uav == params.uav and paper.tables == params.tables
     for f in dataclasses.fields(w):
         if f.name not in keep:
