@@ -115,6 +115,7 @@ class CompanionParams:
     engage_bank_rate_deg_s: float
     guided_loiter_period_s: float
     guided_loiter_move_m: float
+    ardupilot_altitude_lead_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,6 +192,7 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("nmpc", "mu_c"): (_non_negative, ">= 0"),
     ("companion", "guided_loiter_period_s"): (_non_negative, ">= 0 (0 = off)"),
     ("companion", "guided_loiter_move_m"): (_non_negative, ">= 0 (0 = on the period only)"),
+    ("companion", "ardupilot_altitude_lead_s"): (lambda v: 0 < v <= 10, "in (0, 10] s"),
     ("nmpc", "q_circ"): (_non_negative, ">= 0"),
     ("nmpc", "climb_preview_s"): (lambda v: 0 <= v <= 30, "in [0, 30] s (0 = off)"),
 }

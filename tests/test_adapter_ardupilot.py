@@ -379,7 +379,21 @@ def test_altitude_target_leads_by_the_configured_time(params):
         ad.command(GuidanceCommand(20.0, 0.0, 0.0, 2.0), state(), 10.0)
         alt = port.of("command_int", mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE)[0][9]
         assert alt - ORIGIN.alt_m - 80.0 == pytest.approx(2.0 * lead)
-    assert ArduPlaneAdapter(RecordingPort(), params, ORIGIN).altitude_lead_s == 1.5
+    # the default comes from [companion] ardupilot_altitude_lead_s
+    lead_p = params.companion.ardupilot_altitude_lead_s
+    assert ArduPlaneAdapter(RecordingPort(), params, ORIGIN).altitude_lead_s == lead_p
+    other = dataclasses.replace(params, companion=dataclasses.replace(
+        params.companion, ardupilot_altitude_lead_s=2.5))
+    assert ArduPlaneAdapter(RecordingPort(), other, ORIGIN).altitude_lead_s == 2.5
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="altitude lead"):
             ArduPlaneAdapter(RecordingPort(), params, ORIGIN, altitude_lead_s=bad)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, 11.0, float("nan"), "1.5"])
+def test_params_reject_a_bad_altitude_lead(params, bad):
+    base = {s: dataclasses.asdict(getattr(params, s)) for s in (
+        "mission", "feasible", "orbit", "tables", "uav", "nmpc", "envelope", "companion")}
+    base["companion"]["ardupilot_altitude_lead_s"] = bad
+    with pytest.raises(ParamsError, match="ardupilot_altitude_lead_s"):
+        params_from_mapping(base)

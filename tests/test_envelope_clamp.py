@@ -23,7 +23,6 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused, Px4Adapter
-from companion.adapters.ardupilot import ALTITUDE_LEAD_S
 from companion.adapters.base import quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, VehicleState
@@ -284,7 +283,7 @@ class CheckingPort:
             struct.pack("<f", v)  # raises OverflowError when it does not fit
 
     def command_int(self, command, frame, p1=0.0, p2=0.0, p3=0.0, p4=0.0, x=0, y=0, z=0.0):
-        env, lead = self.p.envelope, ALTITUDE_LEAD_S
+        env, lead = self.p.envelope, self.p.companion.ardupilot_altitude_lead_s
         self._f32(p1, p2, p3, p4, z)
         assert -2**31 <= x < 2**31 and -2**31 <= y < 2**31
         if command == mav.MAV_CMD_GUIDED_CHANGE_SPEED:

@@ -101,9 +101,6 @@ CLIMBS = ("altitude", "pitch")
 # TECS filters the height demand (TECS_HDEM_TCONST, 3 s by default) and climbs at about
 # lead / TECS_HDEM_TCONST of the asked rate; one tick (0.5 s) got 0.13-0.29 of it in SITL,
 # 1.5 s was the best compromise measured (docs/results.md, SITL)
-ALTITUDE_LEAD_S = 1.5
-
-
 class ArduPlaneAdapter:
     name = "ardupilot"
     control_mode = "GUIDED"
@@ -119,7 +116,7 @@ class ArduPlaneAdapter:
         refresh_s: float = 2.0,
         lookahead_s: float = 1.0,
         pitch_trim_rad: float = 0.03,
-        altitude_lead_s: float = ALTITUDE_LEAD_S,
+        altitude_lead_s: float | None = None,
     ) -> None:
         if turn not in TURNS:
             raise ValueError(f"ArduPlane turn method {turn!r} must be one of {TURNS}")
@@ -133,6 +130,8 @@ class ArduPlaneAdapter:
         self.refresh_s = refresh_s
         self.lookahead_s = lookahead_s
         self.pitch_trim_rad = pitch_trim_rad
+        if altitude_lead_s is None:  # [companion] ardupilot_altitude_lead_s
+            altitude_lead_s = params.companion.ardupilot_altitude_lead_s
         if not (math.isfinite(altitude_lead_s) and altitude_lead_s > 0):
             raise ValueError(f"altitude lead {altitude_lead_s!r} s must be finite and > 0")
         # the altitude target sits climb x lead ahead: TECS climbs at about lead /
