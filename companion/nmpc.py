@@ -1,7 +1,7 @@
 """The paper's NMPC (Section IV, Eqs. 12-23, 38, 39) for one relay UAV of a pair.
 
 Built once with CasADi (single shooting: the Euler model of Eq. 11 is unrolled symbolically,
-so the decision vector is the N controls plus three slacks per stage), solved every tick:
+so the decision vector is the N controls plus the soft constraints' slacks), solved every tick:
 
 - cost Eqs. 12-17 with per-stage orbits (centre, height) and the pair UAV's predicted
   positions (the d~ term is switched off when there is no pair plan);
@@ -9,10 +9,15 @@ so the decision vector is the N controls plus three slacks per stage), solved ev
 - UAV-UAV separation r_c (Eq. 22), circular no-fly zones (Eq. 23, with each zone's own
   radius) and the flight-path angle limit as soft constraints ``S_k <= s_k, s_k >= 0`` with
   an exact penalty ``mu_c (s_k + s_k^2 / 2)`` in the cost: the problem is always feasible,
-  and with no violation available the slack is zero, so the constraint holds exactly. Each
-  group (separation, no-fly zones, path angle) has its own slack at each stage: with one
-  shared slack, a stage that paid to exceed gamma_max (a steep dive for a falling orbit)
-  had its no-fly zones relaxed by as much for free, and the UAV flew into them;
+  and with no violation available the slack is zero, so the constraint holds exactly.
+  Separation and the no-fly zones have a slack each at each stage, the path angle one over
+  the horizon (its largest excess): with one shared slack, a stage that paid to exceed
+  gamma_max (a steep dive for a falling orbit) had its no-fly zones relaxed by as much for
+  free, and the UAV flew into them; with one slack per group over the horizon, a zone
+  entered at one stage was free at every other (held-out routes: -13.9 m), and with
+  separation and zones sharing one per stage, zones were entered on 4 of 38 routes
+  (docs/benchmarks.md). An NMPC built with ``max_no_fly = 0`` (the companion's: the board
+  has no no-fly zone input) has no zone slacks;
 - warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
 - optional wrong-way recovery (not in the paper; ``params.nmpc.q_circ`` > 0): a circulation
   term switched on while :attr:`Nmpc.circulation` (``companion.circulation``) says the UAV
@@ -77,7 +82,6 @@ from companion.model import (
 from companion.params import Params
 
 _EPS_D = 1e-6  # smoothing inside square roots (m^2, normalised units)
-N_SLACK = 3  # soft-constraint slacks per stage: UAV-UAV separation, no-fly zones, path angle
 
 # QP solvers for sqpmethod and their quiet options (measured in docs/benchmarks.md)
 QP_SOLVERS: dict[str, dict[str, Any]] = {
@@ -195,6 +199,8 @@ class Nmpc:
         self._climb_stage_m = params.nmpc.climb_preview_rate_m_s * self._ts
         self._preview = params.nmpc.climb_preview_s > 0
         self._m = max_no_fly
+        self._stage_slacks = 2 if max_no_fly else 1  # separation (, no-fly zones) per stage
+        self._n_slack = self._stage_slacks * self._n + 1  # + the path angle's
         self._qpsol = qpsol
         self._integrator = integrator
         self._max_iter = int(max_iter if max_iter is not None else params.nmpc.max_iter)
@@ -251,7 +257,10 @@ class Nmpc:
         uav, w = p.uav, p.nmpc
         P = ca.SX.sym("p", lay.size)
         U = ca.SX.sym("u", NU, n)
-        S = ca.SX.sym("s", N_SLACK * n)  # per stage: separation, no-fly zones, path angle
+        # slacks: per stage separation (and the no-fly zones, with zone slots), then the path
+        # angle's over the horizon
+        n_ss = self._stage_slacks
+        S = ca.SX.sym("s", n_ss * n + 1)
         x = P[lay.x0]
         cen = ca.reshape(P[lay.centre], 2, n + 1)
         hgt = P[lay.height]
@@ -289,7 +298,8 @@ class Nmpc:
                 a = circulation_ratio(x, cen[0, k], cen[1, k], cvx, cvy, r_d, uav.v0_m_s, ca)
                 res.append(circ_on * math.sqrt(w.q_circ) * circulation_shortfall(a, ca))
             if k >= 1:
-                s_sep, s_nfz, s_gam = (S[N_SLACK * (k - 1) + i] for i in range(N_SLACK))
+                s_sep, s_gam = S[n_ss * (k - 1)], S[n_ss * n]
+                s_nfz = S[n_ss * (k - 1) + 1] if m else s_sep  # (unused without zone slots)
                 d3 = x[IX : IZ + 1] - pair[:, k]
                 sep = (r_c - ca.sqrt(ca.dot(d3, d3) + _EPS_D)) / r_c
                 g.append(pair_on * sep - s_sep)
@@ -311,7 +321,7 @@ class Nmpc:
             dz = turn_c - nfz[0:2, j]
             rad = nfz[2, j]
             g.append(nfz[3, j] * (rad + r_turn - ca.sqrt(ca.dot(dz, dz) + _EPS_D)) / rad
-                     - S[N_SLACK * (n - 1) + 1])
+                     - S[n_ss * (n - 1) + 1])
         rvec = ca.vertcat(*res)
         cost = 0.5 * ca.dot(rvec, rvec) + w.mu_c * (ca.sum1(S) + 0.5 * ca.dot(S, S))
         wvec = ca.vertcat(ca.vec(U), S)
@@ -345,7 +355,7 @@ class Nmpc:
             # semi-definite whatever the constraints do, so the QP stays convex
             lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
             jr = ca.jacobian(rvec, wvec)
-            hdiag = ca.DM(np.concatenate([np.zeros(NU * n), np.full(N_SLACK * n, w.mu_c)]))
+            hdiag = ca.DM(np.concatenate([np.zeros(NU * n), np.full(self._n_slack, w.mu_c)]))
             hgn = lam_f * (ca.mtimes(jr.T, jr) + ca.diag(hdiag))
             opts["hess_lag"] = ca.Function(
                 "nmpc_hess_gn", [wvec, P, lam_f, lam_g], [hgn],
@@ -354,8 +364,8 @@ class Nmpc:
         solver = ca.nlpsol("nmpc_nlp", self._solver_name, nlp, opts)
         lo = np.tile([uav.v0_m_s - uav.v_max_m_s, -uav.w_chi_max_rad_s, -uav.w_gamma_max_rad_s], n)
         hi = np.tile([uav.v0_m_s + uav.v_max_m_s, uav.w_chi_max_rad_s, uav.w_gamma_max_rad_s], n)
-        lbx = np.concatenate([lo, np.zeros(N_SLACK * n)])
-        ubx = np.concatenate([hi, np.full(N_SLACK * n, np.inf)])
+        lbx = np.concatenate([lo, np.zeros(self._n_slack)])
+        ubx = np.concatenate([hi, np.full(self._n_slack, np.inf)])
         self._u_lo, self._u_hi = lo.reshape(n, NU), hi.reshape(n, NU)
         # one stacked input z = (w0, p, lam_x0, lam_g0), one stacked output
         # y = (w, f, lam_x, lam_g, kkt, viol): a single conversion each way per tick
@@ -530,14 +540,17 @@ class Nmpc:
         """Eq. 12 plus the penalties of controls (N, 3) for a packed parameter vector, every
         slack at the smallest value its constraints allow."""
         n, m = self._n, self._m
-        w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1), np.zeros(N_SLACK * n)])
+        w = np.concatenate([np.asarray(controls, dtype=float).reshape(-1),
+                            np.zeros(self._n_slack)])
         g_all = np.asarray(self._g_fn(w, pv)).reshape(-1)
         g = g_all[: n * (m + 2)].reshape(n, -1)  # per stage: sep, m zones, gamma
-        slack = np.stack([g[:, 0], g[:, 1 : 1 + m].max(axis=1, initial=-np.inf), g[:, -1]], axis=1)
+        stage = [g[:, 0]] + ([g[:, 1 : 1 + m].max(axis=1)] if m else [])
+        slack = np.stack(stage, axis=1)  # (n, stage slacks)
         if m and self._terminal_turn:  # then the terminal safe turn, one per zone, on the
             # last stage's no-fly slack
             slack[-1, 1] = max(slack[-1, 1], float(g_all[n * (m + 2) :].max()))
-        w[NU * n :] = np.maximum(slack, 0.0).reshape(-1)
+        w[NU * n : NU * n + slack.size] = np.maximum(slack, 0.0).reshape(-1)
+        w[-1] = max(float(g[:, -1].max()), 0.0)  # the path angle's, over the horizon
         return float(self._f_fn(w, pv))
 
     # ------------------------------------------------------------------ helpers

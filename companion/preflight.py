@@ -161,7 +161,7 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
 
     t0 = timer()
     try:
-        nmpc = Nmpc(params)
+        nmpc = Nmpc(params, max_no_fly=0)  # as relay-companion run builds it
     except Exception as exc:  # a solver that cannot be built is a clear FAIL, not a crash
         return _fail("solver", f"the NMPC could not be built: {type(exc).__name__}: {exc}")
     build_s = timer() - t0

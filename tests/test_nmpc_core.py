@@ -144,6 +144,39 @@ def test_no_fly_slack_is_not_bought_by_the_path_angle(params, nmpc) -> None:
     assert with_zone > free + params.nmpc.mu_c  # the zone's violation is paid for
 
 
+def test_no_fly_violations_are_paid_at_every_stage(params, nmpc) -> None:
+    """Zones have a slack per stage: entering a zone at two stages costs more than at one.
+    With one slack per group over the horizon the second stage's entry was free, and on
+    held-out routes the UAV entered a zone by 13.9 m (docs/benchmarks.md)."""
+    from companion.model import rollout
+
+    x = initial_states(np.zeros(2), 60.0, 45.0, 20.0)[0]
+    u = np.tile([20.0, 20.0 / 45.0, 0.0], (params.nmpc.horizon, 1))
+    path = rollout(x, u, params.uav, params.nmpc.ts_s, "lag_simpson")
+    one = NoFlyZone(float(path[2][0]), float(path[2][1]), 8.0)  # stage 2 at its centre
+    two = NoFlyZone(float(path[5][0]), float(path[5][1]), 8.0)  # and stage 5
+    c_one = nmpc.cost_of(_inp(params, x, no_fly=(one,)), u)
+    c_both = nmpc.cost_of(_inp(params, x, no_fly=(one, two)), u)
+    assert c_both > c_one + params.nmpc.mu_c
+
+
+def test_without_zone_slots_it_flies_the_same_plan(params, nmpc) -> None:
+    """``max_no_fly = 0`` (the companion's build: no zone input on the board) drops the
+    zone constraints and slacks, and with no zone given solves the same problem."""
+    lean = Nmpc(params, max_no_fly=0, backend="interpreted")
+    x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
+    pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))
+    a = lean.step(_inp(params, x, pair=pair))
+    b = nmpc.step(_inp(params, x, pair=pair))
+    nmpc.reset()
+    assert a.status is GuidanceStatus.OK and b.status is GuidanceStatus.OK
+    np.testing.assert_allclose(a.plan.controls, b.plan.controls, atol=1e-5)
+    assert lean.cost_of(_inp(params, x, pair=pair), a.plan.controls) == pytest.approx(
+        nmpc.cost_of(_inp(params, x, pair=pair), a.plan.controls))
+    with pytest.raises(GuidanceError, match="max_no_fly"):
+        lean.step(_inp(params, x, no_fly=(NoFlyZone(0.0, 0.0, 10.0),)))
+
+
 class _StoppedSolver:
     """The real solver, whose result is reported with its slacks out of step with its
     controls (primal violation 0.01), as sqpmethod sometimes stops with a zone active;

@@ -197,7 +197,9 @@ def run(args: argparse.Namespace) -> int:
     if args.guidance == "nmpc":
         from companion.nmpc import Nmpc  # CasADi build: only when asked for
 
-        guidance = Nmpc(params)
+        # no zone slots: the board has no no-fly zone input yet (docs/guidance.md), and each
+        # slot costs solve time (docs/benchmarks.md, "NMPC solve time")
+        guidance = Nmpc(params, max_no_fly=0)
     else:
         guidance = Lvfg(params)
     stop = threading.Event()

@@ -59,6 +59,10 @@ class _Recorder:
         return out
 
 
+# the companion's build (relay-companion run, preflight): no zone slots, no zone input on board
+ONBOARD: dict[str, Any] = {"max_no_fly": 0}
+
+
 def _loop(params: Params, ticks: int, **kw: Any) -> tuple[list[_Recorder], float]:
     ts = params.nmpc.ts_s
     dur = (ticks - 1) * ts
@@ -75,7 +79,7 @@ def _loop(params: Params, ticks: int, **kw: Any) -> tuple[list[_Recorder], float
 
 
 def _gaps(params: Params, rec: _Recorder, n: int, every: int) -> list[float]:
-    ref = Nmpc(params, horizon=n, solver="ipopt", tol=1e-10, backend="interpreted")
+    ref = Nmpc(params, horizon=n, solver="ipopt", tol=1e-10, backend="interpreted", **ONBOARD)
     gaps = []
     for inp, out in list(zip(rec.inputs, rec.outputs))[::every]:
         if out.status.value not in ("ok", "suboptimal"):
@@ -115,9 +119,9 @@ def run(quick: bool) -> dict[str, Any]:
     table: list[list[Any]] = []
     for n in horizons:
         build0 = time.perf_counter()
-        probe = Nmpc(params, horizon=n)
+        probe = Nmpc(params, horizon=n, **ONBOARD)
         build_s = time.perf_counter() - build0
-        recs, wall = _loop(params, ticks, horizon=n)
+        recs, wall = _loop(params, ticks, horizon=n, **ONBOARD)
         s = _stats(recs)
         gaps = _gaps(params, recs[0], n, every=10 if n <= 12 else 30)
         s.update(backend=probe.backend, backend_note=probe.backend_note, build_s=build_s,
@@ -133,15 +137,17 @@ def run(quick: bool) -> dict[str, Any]:
               f"{s['wall_median_ms']:.3f} / {s['wall_p99_ms']:.3f} ms, "
               f"gap max {s['cost_gap_max']}, {s['status']}", flush=True)
     # the measurement behind the default solver (N = 6, shorter loop)
-    cand = {
+    cand: dict[str, dict[str, Any]] = {
         "sqpmethod+daqp, Gauss-Newton, C code (default)": {},
+        "the same with 4 no-fly zone slots (the kinematic cases' build), none set": {
+            "max_no_fly": 4},
         "sqpmethod+daqp, Gauss-Newton, interpreted": {"backend": "interpreted"},
         "sqpmethod+qrqp, Gauss-Newton, interpreted": {"backend": "interpreted", "qpsol": "qrqp"},
         "sqpmethod+daqp, exact Hessian, interpreted": {"backend": "interpreted", "hessian": "exact"},
         "ipopt (exact Hessian), interpreted": {"backend": "interpreted", "solver": "ipopt"},
     }
     for label, kw in cand.items():
-        recs, _ = _loop(params, 40 if quick else 120, **kw)
+        recs, _ = _loop(params, 40 if quick else 120, **{**ONBOARD, **kw})
         s = _stats(recs)
         out["solvers_n6"][label] = s
         table.append([f"N=6 {label}: CPU median / p99", f"{s['median_ms']:.3f} / {s['p99_ms']:.3f}", "ms"])
