@@ -93,14 +93,12 @@ def loiter_radius_m(orbit_radius_m: float, turn_radius_m: float) -> float:
     emulator, docs/reliability.md)."""
     return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, turn_radius_m,
                REPOSITION_RADIUS_MIN_M)
+
+
 TURNS = ("roll", "heading")
 CLIMBS = ("altitude", "pitch")
 
 
-# how far ahead (s of the commanded climb) the GUIDED_CHANGE_ALTITUDE target sits: ArduPlane's
-# TECS filters the height demand (TECS_HDEM_TCONST, 3 s by default) and climbs at about
-# lead / TECS_HDEM_TCONST of the asked rate; one tick (0.5 s) got 0.13-0.29 of it in SITL,
-# 1.5 s was the best compromise measured (docs/results.md, SITL)
 class ArduPlaneAdapter:
     name = "ardupilot"
     control_mode = "GUIDED"
@@ -130,6 +128,10 @@ class ArduPlaneAdapter:
         self.refresh_s = refresh_s
         self.lookahead_s = lookahead_s
         self.pitch_trim_rad = pitch_trim_rad
+        # how far ahead (s of the commanded climb) the GUIDED_CHANGE_ALTITUDE target sits:
+        # ArduPlane's TECS filters the height demand (TECS_HDEM_TCONST, 3 s by default); one
+        # tick (0.5 s) got 0.13-0.29 of the climb in SITL, 1.5 s was the best compromise
+        # measured, 3 s climbed better but flew wider orbits (docs/results.md, SITL)
         if altitude_lead_s is None:  # [companion] ardupilot_altitude_lead_s
             altitude_lead_s = params.companion.ardupilot_altitude_lead_s
         if not (math.isfinite(altitude_lead_s) and altitude_lead_s > 0):
