@@ -164,17 +164,10 @@ def test_without_zone_slots_it_flies_the_same_plan(params, nmpc) -> None:
     """``max_no_fly = 0`` (the companion's build: no zone input on the board) drops the
     zone constraints and slacks, and with no zone given solves the same problem."""
     lean = Nmpc(params, max_no_fly=0, backend="interpreted")
-    x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
-    pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))
-    a = lean.step(_inp(params, x, pair=pair))
-    b = nmpc.step(_inp(params, x, pair=pair))
-    nmpc.reset()
-    assert a.status is GuidanceStatus.OK and b.status is GuidanceStatus.OK
-    np.testing.assert_allclose(a.plan.controls, b.plan.controls, atol=1e-5)
-    assert lean.cost_of(_inp(params, x, pair=pair), a.plan.controls) == pytest.approx(
-        nmpc.cost_of(_inp(params, x, pair=pair), a.plan.controls))
+    inp, plan = _same_plan(params, lean, nmpc)
+    assert lean.cost_of(inp, plan.controls) == pytest.approx(nmpc.cost_of(inp, plan.controls))
     with pytest.raises(GuidanceError, match="max_no_fly"):
-        lean.step(_inp(params, x, no_fly=(NoFlyZone(0.0, 0.0, 10.0),)))
+        lean.step(_inp(params, plan.states[0], no_fly=(NoFlyZone(0.0, 0.0, 10.0),)))
 
 
 class _StoppedSolver:
@@ -215,14 +208,20 @@ def test_a_stopped_solve_is_kept_when_it_beats_the_shifted_plan(params) -> None:
     np.testing.assert_allclose(dropped.plan.controls[:-1], kept.plan.controls[1:])
 
 
-def test_codegen_and_interpreted_agree(params, nmpc, compiled) -> None:
+def _same_plan(params, one: Nmpc, other: Nmpc):
+    """Both solve one input with a pair plan to the same controls; (input, one's plan)."""
     x = initial_states(np.zeros(2), 55.0, 40.0, 20.0)[0]
-    pair = PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7))
-    a = compiled.step(_inp(params, x, pair=pair))
-    b = nmpc.step(_inp(params, x, pair=pair))
-    nmpc.reset()
-    assert b.status is GuidanceStatus.OK and a.status is GuidanceStatus.OK
+    inp = _inp(params, x, pair=PairPlan(0.0, 0.5, np.array([[-45.0, 0.0, 60.0]] * 7)))
+    a, b = one.step(inp), other.step(inp)
+    one.reset()
+    other.reset()
+    assert a.status is GuidanceStatus.OK and b.status is GuidanceStatus.OK
     np.testing.assert_allclose(a.plan.controls, b.plan.controls, atol=1e-5)
+    return inp, a.plan
+
+
+def test_codegen_and_interpreted_agree(params, nmpc, compiled) -> None:
+    _same_plan(params, compiled, nmpc)
 
 
 def test_solution_matches_tightly_converged_ipopt(params, nmpc) -> None:
