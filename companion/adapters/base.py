@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
-from companion.frames import GeoOrigin
+from companion.frames import GeoOrigin, bank_to_turn_rate
 from companion.params import EnvelopeParams, OrbitParams
 
 
@@ -169,7 +169,7 @@ class Envelope:
         """The tightest circle at this airspeed (clamped to the envelope's) and the envelope's
         bank: v^2 / (g tan bank_max)."""
         v = min(max(airspeed_m_s, self.p.airspeed_min_m_s), self.p.airspeed_max_m_s)
-        return v * v / (9.80665 * math.tan(math.radians(self.p.bank_max_deg)))
+        return v / bank_to_turn_rate(math.radians(self.p.bank_max_deg), v)
 
     def lateral_accel(self, a_m_s2: float, clamped: list[str]) -> float:
         self.check(lateral_accel=a_m_s2)
