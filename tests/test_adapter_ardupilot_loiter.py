@@ -112,6 +112,24 @@ def test_a_faster_speed_re_sends_it_at_once_with_a_wider_radius(params):
     assert radii(50.0, 16.5) == [pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(30.0)))]  # clamped
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), None])
+def test_a_missing_or_non_finite_speed_falls_back_to_the_kept_one(params, bad):
+    """keep_loiter without a usable speed sizes the circle for the speed last sent (ArduPlane
+    flies it), else v0: never a NaN radius on the wire."""
+    env = Envelope(params.envelope)
+    port = AckPort()
+    ad = ArduPlaneAdapter(port, params, ORIGIN)
+    ad.keep_loiter(ORBIT, 10.0, bad)
+    (call,) = port.of("command_int", REPO)
+    assert call[5] == pytest.approx(loiter_radius_m(45.0, env.turn_radius_m(params.uav.v0_m_s)))
+    ad.engage(state(), 11.0)
+    ad.command(GuidanceCommand(26.0, 0.0, 0.0, 0.0), state(), 11.0)  # sends 26 m/s
+    port.calls.clear()
+    ad.keep_loiter(ORBIT, 20.0, bad)  # the period has run out: re-sent
+    (call,) = port.of("command_int", REPO)
+    assert call[5] == pytest.approx(loiter_radius_m(45.0, env.turn_radius_m(26.0)))
+
+
 def test_height_change_triggers_and_move_zero_is_period_only(params):
     port = AckPort()
     ad = ArduPlaneAdapter(port, _with(params, guided_loiter_move_m=20.0), ORIGIN)
