@@ -2,7 +2,7 @@
 
 One real multi-process Case 1 mission (Zenoh router, JSBSim world with the emulated ArduPlane,
 relay-gcs convoy, two relay-companion run with the NMPC): uav1's companion is SIGKILLed at
-24 s and stays dead until 56 s of the 58 s mission (``--fault uav1@24+32``). While it
+24 s and stays dead until 80 s of the 82 s mission (``--fault uav1@24+56``). While it
 commanded, it kept ArduPlane's own GUIDED loiter point on its current orbit
 (``companion.guided_loiter_period_s``), at a radius ArduPlane can turn at the speed it keeps
 (``loiter_radius_m``); after GUIDED_TIMEOUT ArduPlane flies to that point and circles it,
@@ -29,9 +29,13 @@ from sim.mission import MissionConfig, MissionRun, run_mission
 from sim.mission_faults import KillRestart
 from tests.deploy_support import route_area_table
 
-DURATION_S = 58.0
-KILL = KillRestart("uav1", 24.0, 32.0)
-SETTLE_S = 20.0  # from the kill: GUIDED_TIMEOUT, the flight over and the capture
+DURATION_S = 82.0
+KILL = KillRestart("uav1", 24.0, 56.0)
+# from the kill: GUIDED_TIMEOUT (3 s), the flight over and the L1 capture. The capture is slow
+# (L1 distance ~100 m at 25 m/s, over the ~55 m radius): from 576 starts 60-120 m out, any
+# heading, the L1 law with a 0.35 s bank lag stays within 9 m of its circle after 12 s
+# (median), 30 s (p90), 38 s (worst). 20 s failed once in CI (a circle 13 m off its point).
+SETTLE_S = 42.0
 
 
 @pytest.fixture(scope="module")
