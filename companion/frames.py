@@ -161,6 +161,18 @@ class GeoOrigin:
         return int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round(float(alt) * 1e3))
 
 
+def origin_of_table_meta(meta: object) -> GeoOrigin | None:
+    """The map origin an orbit table's header carries (``meta.origin``), None when it has none;
+    ValueError when it is malformed."""
+    o = meta.get("origin") if isinstance(meta, dict) else None
+    if not isinstance(o, dict):
+        return None
+    try:
+        return GeoOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"bad origin in the table header ({exc})") from None
+
+
 def ned_cm_s_to_enu_m_s(vx_cm_s: int, vy_cm_s: int, vz_cm_s: int) -> FloatArray:
     """GLOBAL_POSITION_INT velocity (NED, cm/s) -> ENU m/s."""
     return ned_to_enu(np.array([vx_cm_s, vy_cm_s, vz_cm_s], dtype=float) * 0.01)

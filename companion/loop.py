@@ -50,6 +50,7 @@ from companion.loop_ports import (
     in_orbit_tube,
     json_safe,
 )
+from companion.no_fly import NoFlyZones, clearance_m
 from companion.params import Params
 from companion.supervisor import STATUS_STATE, Decision, Observation, State, Supervisor
 
@@ -91,6 +92,7 @@ class Companion:
         on_tick: Callable[[Decision], object] | None = None,
         approach_m: float | None = None,
         accept_suboptimal: bool = True,
+        no_fly: NoFlyZones | None = None,
     ) -> None:
         self.p = params
         self.uav_id = uav_id
@@ -114,6 +116,10 @@ class Companion:
         self.approaching = False
         self.accept_suboptimal = accept_suboptimal
         self.on_tick = on_tick
+        # no-fly zones: the NMPC keeps its plan out of them (it must be built with at least
+        # this many slots); LVFG (the approach, a fallback) does not know them
+        self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
+        self._inside: str | None = None  # the zone the UAV is in, as last said
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
         self.counters = LoopCounters()
@@ -282,6 +288,7 @@ class Companion:
                 log.warning("prime refused: %s", exc)
         self.last_output = out
         self.last_sent = sent
+        self._watch_zones(state)
         self._report(d, state, out, lookup, now_valid)
         elapsed = self.clock.now() - t0
         if elapsed > self.p.companion.tick_s:
@@ -294,6 +301,23 @@ class Companion:
         if self.on_tick is not None:
             self.on_tick(d)
         return d
+
+    def _watch_zones(self, state: VehicleState | None) -> None:
+        """Count the ticks spent inside a no-fly zone; say each entry and exit (a warning)."""
+        if not self.no_fly.zones or state is None:
+            return
+        inside = next((n for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)
+                       if math.hypot(state.x_m - z.centre_x_m, state.y_m - z.centre_y_m)
+                       < z.radius_m), None)
+        if inside is not None:
+            self.counters.no_fly_inside += 1
+        if inside != self._inside:
+            text = (f"relay {self.uav_id}: inside no-fly zone {inside}" if inside is not None
+                    else f"relay {self.uav_id}: out of no-fly zone {self._inside}")
+            log.warning("%s", text)
+            if not self.link.silent():
+                self.link.statustext(SEVERITY_WARNING, text[:50])
+            self._inside = inside
 
     def _aim_loiter(self, adapter: Adapter, lookup: OrbitLookup) -> None:
         """ArduPlane: its own GUIDED loiter point follows the current orbit (stage 0, else the
@@ -316,7 +340,7 @@ class Companion:
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
                pair: PairPlan | None) -> GuidanceOutput | None:
         inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair,
-                            ahead=self.ahead)
+                            no_fly=self.no_fly.zones, ahead=self.ahead)
         c = lookup.centre_xy_m[0]
         far = abs(math.hypot(state.x_m - float(c[0]), state.y_m - float(c[1]))
                   - self.p.orbit.r_d_m)
@@ -455,6 +479,8 @@ class Companion:
         if lookup is not None:
             rec["orbit0"] = [round(float(v), 2) for v in (*lookup.centre_xy_m[0],
                                                            lookup.height_m[0])]
+        if state is not None and self.no_fly.zones:
+            rec["nfz_m"] = round(clearance_m(state.x_m, state.y_m, self.no_fly.zones) or 0.0, 2)
         if self.last_convoy_xy is not None:
             rec["convoy"] = [round(v, 2) for v in self.last_convoy_xy]
         if out is not None:

@@ -249,6 +249,11 @@ class Nmpc:
         return self._ts
 
     @property
+    def zone_slots(self) -> int:
+        """How many no-fly zones a step may be given (``max_no_fly`` at the build)."""
+        return self._m
+
+    @property
     def solver_name(self) -> str:
         return f"{self._solver_name}+{self._qpsol}" if self._solver_name == "sqpmethod" else "ipopt"
 

@@ -6,14 +6,16 @@ the operator should know; each PX4 parameter gets its own verdict line). In orde
 
 1. params     the parameter file is valid;
 2. table      the orbit table loads (checksums, version) and matches the params and map hashes;
-3. solver     the NMPC builds and solves a sample problem (an orbit from the table) within the
-              tick budget on this CPU; the measured margin is reported;
-4. autopilot  the autopilot answers with the expected kind, fixed-wing, a supported firmware and
+3. no-fly     the no-fly zone file, if one is given, is valid (``companion.no_fly``);
+4. solver     the NMPC builds (one slot per no-fly zone, as the service builds it) and solves a
+              sample problem (an orbit from the table) within the tick budget on this CPU; the
+              measured margin is reported;
+5. autopilot  the autopilot answers with the expected kind, fixed-wing, a supported firmware and
               the parameters the adapter relies on, in sane ranges (PARAM_REQUEST_READ); with a
               signing key (``signing_key``, same file rules as ``relay-companion run``) the probe
               signs what it sends and checks what it hears, and a missing, wrong or unused key
               is said in so many words;
-5. zenoh      the Zenoh router/peers are reachable.
+6. zenoh      the Zenoh router/peers are reachable.
 """
 
 from __future__ import annotations
@@ -150,9 +152,34 @@ def mirrored_pair(plan: Any, centres_xy_m: np.ndarray) -> Any:
     return PairPlan(stamp_s=plan.stamp_s, ts_s=plan.ts_s, xyz_m=xyz)
 
 
+def check_no_fly(path: str | Path | None, table: Any | None) -> tuple[Check, Any]:
+    """The zone file given to ``relay-companion run --no-fly`` (its centres in the table's
+    map frame) -> (check, NoFlyZones or None)."""
+    from companion.frames import origin_of_table_meta
+    from companion.no_fly import NoFlyError, NoFlyZones, load_no_fly
+
+    if not path:
+        return Check("no-fly", PASS, "no zone file given (--no-fly, $RELAY_NO_FLY): only the "
+                     "autopilot's geofence keeps the UAV out of anywhere"), NoFlyZones("", (), ())
+    if table is None:
+        return Check("no-fly", SKIP, "needs a valid table (the map origin)"), None
+    try:
+        origin = origin_of_table_meta(table.header.get("meta", {}))
+    except ValueError as exc:
+        return _fail("no-fly", f"{table.path}: {exc}"), None
+    try:
+        zones = load_no_fly(path, origin)
+    except NoFlyError as exc:
+        return _fail("no-fly", str(exc)), None
+    return Check("no-fly", PASS, f"{len(zones.zones)} zone(s) from {path}: {zones.describe()}",
+                 data={"zones": len(zones.zones)}), zones
+
+
 def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
-                 timer: Callable[[], float] = time.perf_counter) -> Check:
-    """Build the NMPC as the service does and run ``ticks`` closed-loop ticks on a sample."""
+                 timer: Callable[[], float] = time.perf_counter,
+                 no_fly: tuple[Any, ...] = ()) -> Check:
+    """Build the NMPC as the service does (one slot per zone) and run ``ticks`` closed-loop
+    ticks on a sample, with the zones."""
     if params is None:
         return Check("solver", SKIP, "needs valid params")
     from companion.guidance import GuidanceInput, GuidanceStatus
@@ -161,7 +188,7 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
 
     t0 = timer()
     try:
-        nmpc = Nmpc(params, max_no_fly=0)  # as relay-companion run builds it
+        nmpc = Nmpc(params, max_no_fly=len(no_fly))  # as relay-companion run builds it
     except Exception as exc:  # a solver that cannot be built is a clear FAIL, not a crash
         return _fail("solver", f"the NMPC could not be built: {type(exc).__name__}: {exc}")
     build_s = timer() - t0
@@ -179,7 +206,7 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
         orbits = lookup(xy)
         try:
             out = nmpc.step(GuidanceInput(state=state, orbits=orbits,
-                                          radius_m=params.orbit.r_d_m, pair=pair))
+                                          radius_m=params.orbit.r_d_m, pair=pair, no_fly=no_fly))
         except Exception as exc:  # the service's loop would have to survive this: report it
             return _fail("solver", f"{nmpc.solver_name} ({nmpc.backend}) built in {build_s:.1f} s, "
                          f"but tick {k + 1} of the sample problem raised", f"{type(exc).__name__}: "
@@ -197,7 +224,8 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
     good = statuses.get(GuidanceStatus.OK.value, 0) + statuses.get(GuidanceStatus.SUBOPTIMAL.value, 0)
     data = {"build_s": build_s, "median_tick_s": med, "worst_tick_s": worst, "budget_s": budget,
             "margin_s": margin, "statuses": statuses, "backend": nmpc.backend}
-    detail = (f"{nmpc.solver_name} ({nmpc.backend}) built in {build_s:.1f} s; {ticks} ticks: "
+    slots = f", {len(no_fly)} zone slot(s)" if no_fly else ""
+    detail = (f"{nmpc.solver_name} ({nmpc.backend}{slots}) built in {build_s:.1f} s; {ticks} ticks: "
               f"median {med * 1e3:.1f} ms, worst {worst * 1e3:.1f} ms of the {budget * 1e3:.0f} ms "
               f"budget: margin {margin * 1e3:.0f} ms ({100 * margin / budget:.0f}%)")
     problems = []

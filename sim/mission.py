@@ -75,6 +75,7 @@ class MissionConfig:
     # processes take to start cost little simulator time
     startup_speedup: float = 0.5  # (the companions tick on wall time below ~0.3x)
     faults: tuple[KillRestart, ...] = ()  # processes killed and restarted (sim.mission_faults)
+    no_fly_path: Path | None = None  # a no-fly zone file for the companions (--no-fly)
 
 
 @dataclass(slots=True)
@@ -290,6 +291,20 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
     for d in (logs_dir, tlog_dir):
         d.mkdir(parents=True, exist_ok=True)
     origin = umap.origin
+    zone_args: list[str] = []
+    if cfg.no_fly_path is not None:
+        from companion.no_fly import NoFlyError, load_no_fly
+
+        try:
+            zones = load_no_fly(cfg.no_fly_path, origin)
+        except NoFlyError as exc:
+            raise MissionError(str(exc)) from None
+        if zones.zones and cfg.guidance != "nmpc":
+            raise MissionError(f"--no-fly: {cfg.guidance.upper()} does not avoid no-fly zones "
+                               "(fly them with --guidance nmpc)")
+        kept = logs_dir / "no_fly.toml"  # the report reads the zones from here
+        kept.write_bytes(cfg.no_fly_path.read_bytes())
+        zone_args = ["--no-fly", str(kept)]
     mission = params.mission.name
     gx, gy, gz = cfg.gcs_xyz
     zc = ["--zenoh-mode", "client", "--connect"]
@@ -374,7 +389,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                     "--clock", "telemetry", "--guidance", cfg.guidance,
                     "--origin", f"{origin.lat_deg},{origin.lon_deg},{origin.alt_m}",
                     "--log", str(log), "--tlog", str(tl), "--wait-autopilot", "60",
-                    *cfg.extra_companion_args, *zc])
+                    *zone_args, *cfg.extra_companion_args, *zc])
             # 7. monitor
             if cfg.monitor:
                 mport = cfg.monitor_port or free_port()

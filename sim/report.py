@@ -240,6 +240,10 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"(height) on average; against the table's orbits the errors are "
                      f"{tve['orbit_distance_vs_table_m']:.2f} m (orbit distance) and "
                      f"{tve['height_vs_table_m']:.2f} m (height)")
+    nf = doc["metrics"].get("no_fly_min_clearance_m")
+    if nf is not None:
+        lines.append(f"- no-fly zones (`logs/no_fly.toml`): smallest horizontal clearance of "
+                     f"either UAV {nf:.2f} m ({'never entered' if nf >= 0 else 'ENTERED'})")
     if doc["metrics"].get("out_of_comm_causes"):
         lines.append(importlib.import_module("sim.diagnose").markdown_line(
             doc["metrics"]["out_of_comm_causes"]))
@@ -272,6 +276,9 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         d = np.hypot(*(lk.centre_xy_m - result.orbit_centre_xy_m).T)
         dh = np.abs(lk.height_m - result.orbit_height_m)
     metrics = table2(result, run, umap)
+    zones = mission_zones(run, umap)
+    if zones:
+        metrics["no_fly_min_clearance_m"] = sc.no_fly_clearance(result, zones)
     metrics["chain"] = chain_figures(run, umap)
     ok = np.isfinite(d) & np.isfinite(dh)
     # diagnosis: how far the flown orbits (the table's) are from the exact ones, and the
@@ -299,7 +306,7 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
     notes = []
     if plots:
         try:
-            files.update(_plots(result, umap, run, out / "plots"))
+            files.update(_plots(result, umap, run, out / "plots", zones))
         except Exception as exc:  # no picture must cost the figures
             notes.append(f"plots not made: {exc.__class__.__name__}: {exc}")
     doc = {
@@ -352,12 +359,23 @@ def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:
     return doc
 
 
-def _plots(result: SimResult, umap: Any, run: MissionRun, folder: Path) -> dict[str, str]:
+def mission_zones(run: MissionRun, umap: Any) -> tuple[Any, ...]:
+    """The no-fly zones the companions flew with (the copy the mission kept), or ()."""
+    kept = run.config.out_dir / "logs" / "no_fly.toml"
+    if not kept.is_file() or umap.origin is None:
+        return ()
+    from companion.no_fly import load_no_fly
+
+    return load_no_fly(kept, umap.origin).zones
+
+
+def _plots(result: SimResult, umap: Any, run: MissionRun, folder: Path,
+           zones: tuple[Any, ...] = ()) -> dict[str, str]:
     sp = importlib.import_module("sim.plots")  # the NMPC area's Fig. 8-style figures
     folder.mkdir(parents=True, exist_ok=True)
     sp.fig8(result, umap, run.params, folder,
             title=f"SITL {Path(run.config.case).stem} {run.config.guidance.upper()} "
-                  f"({run.config.personality})")
+                  f"({run.config.personality})", no_fly=zones)
     return {f"plot {p.stem}": str(p.relative_to(run.config.out_dir))
             for p in sorted(folder.glob("*.png"))}
 

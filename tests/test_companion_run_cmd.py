@@ -133,3 +133,56 @@ def test_busy_mavlink_port_is_a_clear_error(table, capsys):
         port = s.getsockname()[1]
         assert main(base(table, **{"--mavlink": f"udpin:127.0.0.1:{port}"})) == 4
     assert "cannot open MAVLink" in capsys.readouterr().err
+
+
+def test_bad_no_fly_files_are_refused_before_the_link(table, tmp_path, capsys, monkeypatch):
+    assert main(base(table, **{"--no-fly": str(tmp_path / "none.toml")})) == 2
+    assert "none.toml: cannot read the no-fly zone file" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[zone]]\nx_m = 1\ny_m = 2\nradius_m = -5\n")
+    assert main(base(table, **{"--no-fly": str(bad)})) == 2
+    assert "radius_m must be in (0, 5000]" in capsys.readouterr().err
+    good = tmp_path / "good.toml"
+    good.write_text("[[zone]]\nx_m = 1\ny_m = 2\nradius_m = 5\n")
+    assert main(base(table, **{"--no-fly": str(good), "--guidance": "lvfg"})) == 2
+    assert "--guidance lvfg does not avoid no-fly zones" in capsys.readouterr().err
+    # the service's variable is the default (and the same refusal)
+    monkeypatch.setenv("RELAY_NO_FLY", str(bad))
+    assert main(base(table)) == 2
+    assert "radius_m must be in" in capsys.readouterr().err
+
+
+def test_runs_with_no_fly_zones_built_into_the_nmpc(table, tmp_path):
+    """A real process with --no-fly: the NMPC is built with the zone slots and says the zones."""
+    zones = tmp_path / "z.toml"
+    zones.write_text('[[zone]]\nname = "depot"\nx_m = 500\ny_m = 500\nradius_m = 40\n'
+                     '[[zone]]\nx_m = -500\ny_m = 500\nradius_m = 40\n')
+    port = free_udp_port()
+    with ScriptedAutopilot(port) as peer:
+        stop = threading.Event()
+
+        def feed():
+            while not stop.is_set():
+                peer.send_telemetry()
+                peer.poll(0.05)
+
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", *base(table, **{
+                "--mavlink": f"udpout:127.0.0.1:{port}", "--max-ticks": "2",
+                "--wait-autopilot": "60", "--no-fly": str(zones),
+                "--origin": f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},0"})],
+            stderr=subprocess.PIPE, text=True)
+        th = threading.Thread(target=feed, daemon=True)
+        try:
+            peer.wait_connected(60.0)
+            th.start()
+            rc = proc.wait(timeout=120)
+        finally:
+            stop.set()
+            if th.is_alive():
+                th.join(timeout=5)
+            if proc.poll() is None:
+                proc.kill()
+        err = proc.stderr.read()
+    assert rc == 0, err
+    assert "(2 NMPC zone slots): depot: (500, 500) m, r 40 m; zone 2:" in err

@@ -36,15 +36,15 @@ def preflight(capsys, *, table: Path, mavlink: str, connect: str | None, extra: 
     return rc, verdicts, out
 
 
-ALL_PASS = dict.fromkeys(("params", "table", "solver", "autopilot", "zenoh"), "PASS")
+ALL_PASS = dict.fromkeys(("params", "table", "no-fly", "solver", "autopilot", "zenoh"), "PASS")
 
 
 def test_all_green_on_a_good_setup(capsys, good_table, zenoh_peer):
     with StandInAutopilot() as ap:
         rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
     assert v == ALL_PASS, out
-    assert rc == 0 and "FIT TO FLY: all 5 checks passed" in out
-    assert list(v) == ["params", "table", "solver", "autopilot", "zenoh"]  # in this order
+    assert rc == 0 and "FIT TO FLY: all 6 checks passed" in out
+    assert list(v) == ["params", "table", "no-fly", "solver", "autopilot", "zenoh"]  # in this order
     assert "margin" in out and "ms budget" in out  # the solver reports its measured margin
     assert "GUIDED_TIMEOUT 3 s" in out and "firmware 4.6.0" in out
     assert {"GUIDED_TIMEOUT", "AIRSPEED_MIN", "AIRSPEED_MAX", "ROLL_LIMIT_DEG"} <= set(ap.requests)
@@ -243,3 +243,45 @@ def test_px4_integer_parameters_are_sent_as_their_bytes():
     assert param_as_float(ap, "ardupilot") == 7.0
     real = m.MAVLink_param_value_message(b"COM_OF_LOSS_T", 1.5, m.MAV_PARAM_TYPE_REAL32, 1, 0)
     assert param_as_float(real, "px4") == 1.5
+
+
+def test_no_fly_zones_are_checked_and_built_into_the_solver(capsys, tmp_path, good_table, zenoh_peer,
+                                                            monkeypatch):
+    zones = tmp_path / "z.toml"
+    zones.write_text('[[zone]]\nname = "depot"\nx_m = 40\ny_m = 0\nradius_m = 15\n')
+    with StandInAutopilot() as ap:
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               extra=("--no-fly", str(zones)))
+        assert rc == 0 and v == ALL_PASS, out
+        assert "1 zone(s) from" in out and "depot: (40, 0) m, r 15 m" in out
+        assert "1 zone slot(s)) built in" in out  # the solver is timed as run builds it
+        bad = tmp_path / "bad.toml"
+        bad.write_text('[[zone]]\nx_m = 40\nradius_m = 15\n')
+        monkeypatch.setenv("RELAY_NO_FLY", str(bad))  # the service's variable is the default
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer)
+    assert rc == 1 and v == {**ALL_PASS, "no-fly": "FAIL"}, out
+    assert "needs lat_deg and lon_deg, or x_m and y_m (has x_m)" in out
+
+
+def test_no_fly_check_places_geodetic_zones_only_with_an_origin(tmp_path):
+    from companion.preflight import FAIL, PASS, SKIP, check_no_fly
+
+    zones = tmp_path / "z.toml"
+    zones.write_text('[[zone]]\nx_m = 40\ny_m = 0\nradius_m = 15\n')
+
+    class Table:
+        path = "t.table"
+
+        def __init__(self, meta):
+            self.header = {"meta": meta}
+
+    assert check_no_fly(None, None)[0].verdict == PASS  # none given: nothing to check
+    assert check_no_fly(zones, None)[0].verdict == SKIP  # the table failed already
+    assert check_no_fly(zones, Table({}))[0].verdict == PASS  # map-frame zones need no origin
+    geo = tmp_path / "g.toml"
+    geo.write_text('[[zone]]\nlat_deg = 51.91\nlon_deg = 4.45\nradius_m = 15\n')
+    c, z = check_no_fly(geo, Table({}))
+    assert c.verdict == FAIL and "needs the map's WGS84 origin" in c.detail and z is None
+    assert check_no_fly(geo, Table({"origin": {"lat_deg": 51.9, "lon_deg": 4.45}}))[0].ok
+    c, z = check_no_fly(zones, Table({"origin": {"lat_deg": 95.0, "lon_deg": 4.0}}))
+    assert c.verdict == FAIL and "bad origin in the table header" in c.detail and z is None

@@ -102,7 +102,7 @@ def test_a_warning_is_fit_to_fly_and_a_failure_is_not(capsys, good_table, zenoh_
         rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
                                extra=("--autopilot", "px4"))
     assert rc == 0 and v == {**ALL_PASS, "autopilot": "WARN"}, out
-    assert "FIT TO FLY: all 5 checks passed, with warnings (autopilot)" in out
+    assert "FIT TO FLY: all 6 checks passed, with warnings (autopilot)" in out
     assert "                  [WARN] FW_R_LIM = 45 deg below envelope.bank_max_deg 50" in out
     assert "                  [PASS] COM_OF_LOSS_T = 1 s longer than two" in out
     with StandInAutopilot("px4", params={**FIT_PX4, "FW_R_LIM": 45.0, "FW_AIRSPD_MAX": 25.0},
@@ -131,4 +131,4 @@ def test_emulator_px4_stock_warns_and_a_fit_setup_passes(capsys, good_table, zen
     assert rc == 0 and v == ALL_PASS, out
     assert "COM_OBL_RC_ACT 5, FW_AIRSPD_MIN 10 m/s, FW_AIRSPD_MAX 30 m/s, FW_AIRSPD_STALL 7 m/s, " \
            "FW_R_LIM 50 deg, FW_P_LIM_MAX 30 deg" in out
-    assert out.count("[PASS] ") == 5 + len(PX4_RULES) and "FIT TO FLY: all 5 checks passed\n" in out
+    assert out.count("[PASS] ") == 6 + len(PX4_RULES) and "FIT TO FLY: all 6 checks passed\n" in out

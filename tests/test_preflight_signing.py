@@ -52,7 +52,8 @@ def signed_emulator() -> Iterator[str]:
 
 
 def _autopilot_line(out: str) -> str:
-    return next(line for line in out.splitlines() if line.startswith("[") and "autopilot" in line)
+    return next(line for line in out.splitlines()
+                if line.startswith("[") and line[7:].split()[0] == "autopilot")
 
 
 def test_right_key_passes_against_the_signing_emulator(capsys, signed_emulator, keys,
@@ -72,7 +73,7 @@ def test_no_key_fails_with_a_clear_verdict(capsys, signed_emulator, good_table, 
     line = _autopilot_line(out)
     assert line.startswith("[FAIL] autopilot  no autopilot heartbeat on ")
     assert "if the autopilot requires MAVLink2 signing, give --signing-key FILE" in line
-    assert "NOT FIT TO FLY: 1 of 5 checks did not pass (autopilot)" in out
+    assert "NOT FIT TO FLY: 1 of 6 checks did not pass (autopilot)" in out
 
 
 def test_wrong_key_fails_with_a_clear_verdict(capsys, signed_emulator, keys, good_table,

@@ -20,6 +20,7 @@ from companion.preflight import (
     WARN,
     Check,
     check_autopilot,
+    check_no_fly,
     check_params,
     check_solver,
     check_table,
@@ -44,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "signing ($RELAY_SIGNING_KEY)")
     p.add_argument("--signing-allow-unsigned", action="store_true",
                    help="with --signing-key: still accept unsigned replies")
+    p.add_argument("--no-fly", default=env("RELAY_NO_FLY") or None, metavar="FILE",
+                   help="no-fly zone file, as relay-companion run --no-fly ($RELAY_NO_FLY)")
     p.add_argument("--mavlink-timeout-s", type=float, default=10.0, help="wait this long for the autopilot")
     p.add_argument("--zenoh-timeout-s", type=float, default=5.0, help="wait this long for a Zenoh peer")
     p.add_argument("--solver-ticks", type=int, default=20, help="sample ticks to time (default 20)")
@@ -90,7 +93,10 @@ def run(args: argparse.Namespace) -> int:
     c, table = check_table(args.table, params, args.map_hash)
     emit(c)
     try:
-        emit(check_solver(params, table, ticks=args.solver_ticks))
+        c, zones = check_no_fly(args.no_fly, table)
+        emit(c)
+        emit(check_solver(params, table, ticks=args.solver_ticks,
+                          no_fly=zones.zones if zones is not None else ()))
     finally:
         if table is not None:
             table.close()

@@ -1,7 +1,7 @@
 """``relay-companion run``: the flight program.
 
-Validates every input (params, table, MAVLink connection, ids, Zenoh config, origin, log
-paths) before it touches a link, then: opens MAVLink (own heartbeat, comp 191) and Zenoh,
+Validates every input (params, table, MAVLink connection, ids, Zenoh config, origin, no-fly
+zones, log paths) before it touches a link, then: opens MAVLink (own heartbeat, comp 191) and Zenoh,
 waits for the autopilot, and runs the 2 Hz loop until SIGINT/SIGTERM, ``--duration`` or
 ``--max-ticks``. Exit codes: 0 done, 2 bad input, 3 no autopilot within ``--wait-autopilot``,
 4 a link could not be opened (busy port, missing serial device, Zenoh endpoint in use).
@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -25,11 +26,12 @@ from companion.adapters import make_adapter
 from companion.adapters.ardupilot import CLIMBS, TURNS
 from companion.adapters.px4 import METHODS
 from companion.clock import Clock, ExternalClock, MonotonicClock
-from companion.frames import GeoOrigin
+from companion.frames import GeoOrigin, origin_of_table_meta
 from companion.guidance import Guidance
 from companion.loop import Companion
 from companion.lvfg import Lvfg
 from companion.mavlink_link import LinkConfigError, MavlinkLink, parse_connection
+from companion.no_fly import NoFlyError, NoFlyZones, load_no_fly
 from companion.orbit_table import OrbitTable, TableError
 from companion.params import ParamsError, default_params_path, load_params
 from companion.signing import SigningError, load_signing
@@ -91,6 +93,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --signing-key: still accept unsigned incoming messages")
     p.add_argument("--wait-autopilot", type=float, default=0.0, metavar="S",
                    help="give up (exit 3) without an autopilot after S wall seconds (0: never)")
+    p.add_argument("--no-fly", default=os.environ.get("RELAY_NO_FLY") or None, metavar="FILE",
+                   help="no-fly zones (TOML, [[zone]] tables; docs/deployment.md) the NMPC keeps "
+                        "its plan out of ($RELAY_NO_FLY)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="stop after S seconds on the loop's clock (0: run until signalled)")
     p.add_argument("--max-ticks", type=int, default=0, help="stop after N ticks (0: no limit)")
@@ -99,15 +104,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _origin(text: str | None, table: OrbitTable) -> GeoOrigin:
     if text is None:
-        meta = table.header.get("meta", {})
-        o = meta.get("origin") if isinstance(meta, dict) else None
-        if not isinstance(o, dict):
+        try:
+            origin = origin_of_table_meta(table.header.get("meta", {}))
+        except ValueError as exc:
+            raise InputError(f"{table.path}: {exc}") from None
+        if origin is None:
             raise InputError(f"{table.path}: the table carries no map origin; give --origin "
                              "LAT,LON[,ALT] (the map's WGS84 origin)")
-        try:
-            return GeoOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0)))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{table.path}: bad origin in the table header ({exc})") from None
+        return origin
     parts = text.split(",")
     try:
         vals = [float(v) for v in parts]
@@ -169,11 +173,25 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
         raise InputError(str(exc)) from None
     try:
         origin = _origin(args.origin, table)
+        zones = _zones(args, origin)
     except InputError:
         table.close()
         raise
     return {"params": params, "spec": spec, "zopts": zopts, "table": table, "origin": origin,
-            "signing": signing}
+            "signing": signing, "no_fly": zones}
+
+
+def _zones(args: argparse.Namespace, origin: GeoOrigin) -> NoFlyZones:
+    if not args.no_fly:
+        return NoFlyZones("", (), ())
+    try:
+        zones = load_no_fly(args.no_fly, origin)
+    except NoFlyError as exc:
+        raise InputError(str(exc)) from None
+    if zones.zones and args.guidance != "nmpc":
+        raise InputError(f"--no-fly {args.no_fly}: --guidance {args.guidance} does not avoid "
+                         "no-fly zones; fly them with --guidance nmpc")
+    return zones
 
 
 def run(args: argparse.Namespace) -> int:
@@ -197,9 +215,9 @@ def run(args: argparse.Namespace) -> int:
     if args.guidance == "nmpc":
         from companion.nmpc import Nmpc  # CasADi build: only when asked for
 
-        # no zone slots: the board has no no-fly zone input yet (docs/guidance.md), and each
-        # slot costs solve time (docs/benchmarks.md, "NMPC solve time")
-        guidance = Nmpc(params, max_no_fly=0)
+        # exactly one slot per zone of --no-fly: each slot costs solve time (docs/benchmarks.md,
+        # "NMPC solve time")
+        guidance = Nmpc(params, max_no_fly=len(cfg["no_fly"].zones))
     else:
         guidance = Lvfg(params)
     stop = threading.Event()
@@ -261,6 +279,7 @@ def run(args: argparse.Namespace) -> int:
             log_file=log_out, stream_hz=args.px4_stream_hz, cost_timer=time.perf_counter,
             expect_pair=args.pair_id is not None,
             accept_suboptimal=args.nmpc_suboptimal == "accept",
+            no_fly=cfg["no_fly"],
             on_tick=lambda d: wd.tick(f"{args.uav_id}: {d.text}"),
         )
         t_end = clock.now() + args.duration if args.duration else None
@@ -274,6 +293,9 @@ def run(args: argparse.Namespace) -> int:
             threading.Thread(target=stop_at_end, daemon=True).start()
         wd.ready(f"{args.uav_id}: flying with {link.autopilot}")
         log.info("loop running (%s clock, %s guidance)", args.clock, guidance.name)
+        if cfg["no_fly"].zones:
+            log.info("no-fly zones from %s (%d NMPC zone slots): %s", cfg["no_fly"].path,
+                     getattr(guidance, "zone_slots", 0), cfg["no_fly"].describe())
         comp.run(stop, max_ticks=args.max_ticks or None)
         wd.stopping()
         summary = {"uav_id": args.uav_id, "state": comp.supervisor.state.value,

@@ -137,6 +137,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="save a picture of the operator monitor mid-mission (needs chromium); "
                         "for a set of runs, one per run as OUT/.../CASE-LAW/<PNG's name>")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--no-fly", default=None, metavar="FILE",
+                   help="no-fly zone file for the companions (TOML; e.g. params/no-fly-case1.toml, "
+                        "the paper's Fig. 8 zone); NMPC only")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -174,7 +177,8 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         gcs_xyz=args.gcs, relay=not args.no_relay, monitor=not args.no_monitor,
         monitor_port=args.monitor_port, progress=not args.quiet,
         monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None,
-        overrides=tuple(args.overrides), faults=tuple(getattr(args, "faults", ())))
+        overrides=tuple(args.overrides), faults=tuple(getattr(args, "faults", ())),
+        no_fly_path=Path(args.no_fly) if getattr(args, "no_fly", None) else None)
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -228,6 +232,9 @@ def plan(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]] | 
     K > 1, with table2.md), or None for one plain run. ValueError for a combination that
     cannot be flown as a set."""
     laws = ("lvfg", "nmpc") if args.guidance in (None, "both") else (args.guidance,)
+    if getattr(args, "no_fly", None) and (args.guidance in ("lvfg", "both")
+                                          or (args.case == "all" and args.guidance is None)):
+        raise ValueError("--no-fly needs --guidance nmpc: LVFG does not avoid no-fly zones")
     if args.case == "all":
         return CASES, laws
     if args.guidance != "both" and args.repeat == 1:
