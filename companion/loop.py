@@ -40,6 +40,7 @@ from companion.guidance import (
     GuidanceInput,
     GuidanceOutput,
     GuidanceStatus,
+    NoFlyZone,
     PairPlan,
 )
 from companion.loop_ports import (
@@ -116,9 +117,14 @@ class Companion:
         self.approaching = False
         self.accept_suboptimal = accept_suboptimal
         self.on_tick = on_tick
-        # no-fly zones: the NMPC keeps its plan out of them (it must be built with at least
-        # this many slots); LVFG (the approach, a fallback) does not know them
+        # no-fly zones: the NMPC keeps its plan out of them, grown by no_fly_margin_m (it must
+        # be built with at least this many slots); LVFG (the approach, a fallback) does not
+        # know them. Inside/outside and the clearance logged are against the zones as given.
         self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
+        # what the guidance keeps out of: each zone grown by the autopilot's tracking error
+        pad = params.companion.no_fly_margin_m
+        self.guide_zones = tuple(NoFlyZone(z.centre_x_m, z.centre_y_m, z.radius_m + pad)
+                                 for z in self.no_fly.zones)
         self._inside: str | None = None  # the zone the UAV is in, as last said
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
@@ -340,7 +346,7 @@ class Companion:
     def _guide(self, state: VehicleState, lookup: OrbitLookup,
                pair: PairPlan | None) -> GuidanceOutput | None:
         inp = GuidanceInput(state=state, orbits=lookup, radius_m=self.p.orbit.r_d_m, pair=pair,
-                            no_fly=self.no_fly.zones, ahead=self.ahead)
+                            no_fly=self.guide_zones, ahead=self.ahead)
         c = lookup.centre_xy_m[0]
         far = abs(math.hypot(state.x_m - float(c[0]), state.y_m - float(c[1]))
                   - self.p.orbit.r_d_m)

@@ -116,6 +116,7 @@ class CompanionParams:
     guided_loiter_period_s: float
     guided_loiter_move_m: float
     ardupilot_altitude_lead_s: float
+    no_fly_margin_m: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,6 +194,7 @@ _CHECKS: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
     ("companion", "guided_loiter_period_s"): (_non_negative, ">= 0 (0 = off)"),
     ("companion", "guided_loiter_move_m"): (_non_negative, ">= 0 (0 = on the period only)"),
     ("companion", "ardupilot_altitude_lead_s"): (lambda v: 0 < v <= 10, "in (0, 10] s"),
+    ("companion", "no_fly_margin_m"): (lambda v: 0 <= v <= 200, "in [0, 200] m"),
     ("nmpc", "q_circ"): (_non_negative, ">= 0"),
     ("nmpc", "climb_preview_s"): (lambda v: 0 <= v <= 30, "in [0, 30] s (0 = off)"),
 }

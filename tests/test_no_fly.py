@@ -146,7 +146,9 @@ def test_the_loop_hands_the_zones_to_its_guidance_and_says_entry_and_exit(params
                      clock=clock, bus=bus, log_file=log, no_fly=zones)
     feed(bus, clock)
     tick(comp, clock)
-    assert g.seen and g.seen[-1] == zones.zones  # every solve gets them
+    # every solve gets them, grown by the margin for the autopilot's tracking error
+    pad = params.companion.no_fly_margin_m
+    assert pad > 0 and g.seen and g.seen[-1] == (NoFlyZone(10.0, 20.0, 15.0 + pad),)
     rec = json.loads(log.getvalue().splitlines()[-1])
     assert rec["nfz_m"] == pytest.approx(math.hypot(-55.0, 10.0) - 15.0, abs=0.01)
     assert comp.counters.no_fly_inside == 0 and not any("no-fly" in t for t in link.texts)

@@ -72,6 +72,9 @@ def test_missing_key(tmp_path):
         ("nmpc", "climb_preview_s", -1.0, r"in \[0, 30\] s"),
         ("nmpc", "climb_preview_s", 31.0, r"in \[0, 30\] s"),
         ("nmpc", "climb_preview_rate_m_s", 0.0, "must be > 0"),
+        ("companion", "no_fly_margin_m", -1.0, r"in \[0, 200\] m"),
+        ("companion", "no_fly_margin_m", 250.0, r"in \[0, 200\] m"),
+        ("companion", "ardupilot_altitude_lead_s", 0.0, r"in \(0, 10\] s"),
     ],
 )
 def test_bad_values(section, key, value, msg):
