@@ -133,6 +133,8 @@ class GuidanceCounters:
     orbit_filled: int = 0  # stages whose invalid orbit was filled from a neighbour
     circulation_recoveries: int = 0  # NMPC wrong-way recoveries started (companion.circulation)
     circulation_ticks: int = 0  # ticks flown with the recovery on
+    zone_escape_tries: int = 0  # plans into a no-fly zone re-solved turning the other way
+    zone_escapes: int = 0  # ... and the other way was the better plan
     # the most recent solve times only: a long flight must not grow memory without bound
     solve_time_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
 

@@ -56,6 +56,7 @@ from companion.guidance import (
     GuidanceInput,
     GuidanceOutput,
     GuidanceStatus,
+    NoFlyZone,
     Plan,
     check_input,
     command_from_plan,
@@ -93,6 +94,14 @@ QP_SOLVERS: dict[str, dict[str, Any]] = {
 # "auto" compiles up to this horizon: the single-shooting code grows with N^2 and gcc takes
 # a few seconds at N = 6, tens of seconds at N = 12 and many minutes at N = 20 on a busy box
 CODEGEN_MAX_HORIZON = 12
+
+
+def zone_entry_m(states: FloatArray, zones: tuple[NoFlyZone, ...]) -> float:
+    """How deep the deepest planned stage is inside a zone (horizontal metres; <= 0: outside
+    every zone at every stage)."""
+    x, y = states[:, IX], states[:, IY]
+    return max(float(np.max(z.radius_m - np.hypot(x - z.centre_x_m, y - z.centre_y_m)))
+               for z in zones)
 
 
 def jit_available() -> bool:
@@ -170,12 +179,14 @@ class Nmpc:
         integrator: str = "lag_simpson",
         hessian: str = "gauss-newton",
         terminal_turn: bool = True,
+        zone_escape: bool = True,
         backend: str = "auto",
         cache_dir: Path | None = None,
         deadline_s: float | None = None,
         timer: Callable[[], float] = time.perf_counter,
     ) -> None:
         self._p = params
+        self._zone_escape = zone_escape
         self._n = int(horizon if horizon is not None else params.nmpc.horizon)
         if not 1 <= self._n <= 200:
             raise ValueError(f"horizon must be in [1, 200], got {self._n}")
@@ -510,9 +521,19 @@ class Nmpc:
             c.late += 1
             return self._fallback(inp, x0, t0, f"late solve ({elapsed * 1e3:.1f} ms)")
         controls = np.clip(wsol[: NU * self._n].reshape(self._n, NU), self._u_lo, self._u_hi)
-        self._lam = None if repaired else y[nw + 1 : nw + 1 + nw + ng].copy()
         a = nw + 1 + nw + ng
         states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
+        escaped = False
+        if (self._zone_escape and inp.no_fly and guess is None
+                and zone_entry_m(states, inp.no_fly) > 0.0):
+            alt = self._escape(z, controls)
+            if alt is not None:
+                y, cost, kkt = alt
+                repaired, escaped = False, True
+                controls = np.clip(y[: NU * self._n].reshape(self._n, NU), self._u_lo,
+                                   self._u_hi)
+                states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
+        self._lam = None if repaired else y[nw + 1 : nw + 1 + nw + ng].copy()
         plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=controls)
         self._last = plan
         converged = kkt <= self._kkt_tol * (1.0 + abs(cost)) and not repaired
@@ -532,8 +553,39 @@ class Nmpc:
             cost=cost,
             detail=f"kkt {kkt:.2g}" + (f"; violation {viol:.2g}, slacks recomputed: beats the "
                                        "shifted plan" if repaired else "")
-            + ("; wrong-way recovery" if self.circulation.active else ""),
+            + ("; wrong-way recovery" if self.circulation.active else "")
+            + ("; zone escape: turned the other way" if escaped else ""),
         )
+
+    def _escape(self, z: FloatArray,
+                controls: FloatArray) -> tuple[FloatArray, float, float] | None:
+        """The plan enters a no-fly zone: the zone constraint is not convex, and the warm
+        start keeps turning the way the last plan turned, so solve once more from the
+        opposite full-rate turn at v0 (cold multipliers). Returns (solver output, cost, kkt)
+        when that plan is better by the true cost (slacks recomputed), else None."""
+        nw, npar = self._nw, self._lay.size
+        pv = z[nw : nw + npar]
+        self.counters.zone_escape_tries += 1
+        turn = float(np.sum(controls[:, IUWCHI]))
+        alt_u = np.empty_like(controls)
+        alt_u[:, IUV] = self._p.uav.v0_m_s
+        alt_u[:, IUWCHI] = -math.copysign(self._p.uav.w_chi_max_rad_s, turn)
+        alt_u[:, IUWGAMMA] = 0.0
+        z2 = z.copy()
+        z2[: NU * self._n] = np.clip(alt_u, self._u_lo, self._u_hi).reshape(-1)
+        z2[NU * self._n : nw] = 0.0
+        z2[nw + npar :] = 0.0
+        try:
+            y2 = np.array(self._fn.call([z2])[0].nonzeros())
+        except RuntimeError:
+            return None
+        if not np.all(np.isfinite(y2)) or float(y2[-1]) > 1e-4:
+            return None
+        u2 = np.clip(y2[: NU * self._n].reshape(self._n, NU), self._u_lo, self._u_hi)
+        if self._true_cost(u2, pv) >= self._true_cost(controls, pv):
+            return None
+        self.counters.zone_escapes += 1
+        return y2, float(y2[nw]), float(y2[-2])
 
     def cost_of(self, inp: GuidanceInput, controls: FloatArray) -> float:
         """The cost (Eq. 12 plus the soft-constraint penalties, slacks chosen optimally) of

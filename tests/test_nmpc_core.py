@@ -117,15 +117,24 @@ def test_no_fly_zone_past_the_horizon_is_not_a_trap(params) -> None:
     src = SyntheticOrbitSource(80.0, height_step_m=-50.0, step_x_m=60.0)
     x0 = initial_states(np.zeros(2), 80.0, 45.0, 20.0, (math.pi / 2, -math.pi / 2))
 
-    def clearance(terminal_turn: bool) -> float:
-        gs = [Nmpc(params, terminal_turn=terminal_turn, backend="interpreted") for _ in range(2)]
+    def clearance(terminal_turn: bool, zone_escape: bool = False) -> float:
+        gs = [Nmpc(params, terminal_turn=terminal_turn, zone_escape=zone_escape,
+                   backend="interpreted") for _ in range(2)]
         res = run_closed_loop(gs, straight_route(10.0, 20.0), src, params, no_fly=(zone,), x0=x0)
         assert all(g.counters.fallback_shift + g.counters.fallback_lvfg == 0 for g in gs)
         d = np.hypot(res.fine_xyz_m[..., 0] - zone.centre_x_m, res.fine_xyz_m[..., 1] - zone.centre_y_m)
+        escapes.append(sum(g.counters.zone_escapes for g in gs))
+        if not zone_escape:
+            assert all(g.counters.zone_escape_tries == 0 for g in gs)
         return float(d.min() - zone.radius_m)
 
+    escapes: list[int] = []
     assert clearance(True) >= 0.0
     assert clearance(False) < -1.0  # the scenario is a trap without it
+    # (and the zone escape, a re-solve from the other full turn when a plan enters a zone,
+    # finds the way out on its own: the two guards overlap here)
+    assert clearance(False, zone_escape=True) >= 0.0
+    assert escapes[-1] > 0  # it was the escape that turned away
 
 
 def test_no_fly_slack_is_not_bought_by_the_path_angle(params, nmpc) -> None:

@@ -26,7 +26,7 @@ from companion.clock import Clock
 LinkFn = Callable[[tuple[float, float, float], tuple[float, float, float]], bool]
 
 TRAIL_MAX = 240
-FAILURE_WORDS = ("fail", "overrun", "error", "bad", "timeout", "lost", "drop")
+FAILURE_WORDS = ("fail", "overrun", "error", "bad", "timeout", "lost", "drop", "no_fly")
 
 
 @dataclass(slots=True)

@@ -1,0 +1,74 @@
+"""A no-fly zone on the board, end to end: 40 s of Case 1 in SITL (Zenoh router, JSBSim world
+with the emulated ArduPlane, relay-gcs convoy, two ``relay-companion run --no-fly``) with the
+paper's Fig. 8 zone (``params/no-fly-case1.toml``) across the orbit the UAVs fly.
+
+Asserted on the world's ground truth: the zone is in the way (the orbit circle the companions
+were told to fly crosses it), and neither UAV ever enters it; on the companions' logs: each
+built its NMPC with one zone slot and never said it was inside.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from companion.no_fly import load_no_fly
+from sim.mission import FOLLOWERS, MissionConfig, MissionRun, run_mission
+from tests.conftest import ROOT
+from tests.deploy_support import route_area_table
+
+DURATION_S = 40.0
+ZONES = ROOT / "params" / "no-fly-case1.toml"
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
+    base = tmp_path_factory.mktemp("nofly")
+    table = route_area_table(base / "case1-area.tbl", "case1", DURATION_S)
+    cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
+                        table_path=table, out_dir=base / "run", duration_s=DURATION_S,
+                        speedup=4.0, relay=False, monitor=False, progress=False,
+                        no_fly_path=ZONES)
+    return run_mission(cfg)
+
+
+def test_the_uavs_fly_around_a_zone_across_their_orbit(flown: MissionRun) -> None:
+    from gcs_bridge.urban import load_default_map
+    from sim.report import write_report
+
+    run = flown
+    umap = load_default_map()
+    (zone,) = load_no_fly(ZONES, umap.origin).zones
+    r_d = run.params.orbit.r_d_m
+    pad = run.params.companion.no_fly_margin_m
+    crossing = 0
+    for name, _sid in FOLLOWERS:
+        log = (run.config.out_dir / "logs" / f"companion-{name}.log").read_text()
+        assert "(1 NMPC zone slots): fig8: (275, 155) m, r 20 m" in log
+        assert "inside no-fly zone" not in log
+        ticks = [json.loads(x) for x in run.logs[name].read_text().splitlines()]
+        during = [r for r in ticks if r["t"] >= run.t0_sim_s and "orbit0" in r]
+        assert len(during) > 60
+        # the orbit circle crosses the zone on some ticks: a UAV flying it would enter
+        for r in during:
+            d = math.hypot(r["orbit0"][0] - zone.centre_x_m, r["orbit0"][1] - zone.centre_y_m)
+            crossing += abs(d - r_d) < zone.radius_m
+        assert min(r["nfz_m"] for r in during if "nfz_m" in r) >= 0.0
+    assert crossing >= 10, crossing
+    # the truth: never inside, at any sample, either UAV
+    s = run.truth.samples
+    clear = {sid: min(math.hypot(row[0] - zone.centre_x_m, row[1] - zone.centre_y_m)
+                      - zone.radius_m for row in s.uav[sid]) for _, sid in FOLLOWERS}
+    closest = min(clear.values())
+    print(f"NO-FLY SITL: zone {zone}, margin {pad} m, orbit crossing it on {crossing} ticks; "
+          f"smallest clearance per UAV {clear}")
+    assert closest >= 0.0, clear
+    assert closest < pad + 30.0  # (and the UAVs did come near it: the zone mattered)
+    # the report says it, from the zone file the mission kept
+    doc = write_report(run, plots=False)
+    assert doc["metrics"]["no_fly_min_clearance_m"] == pytest.approx(closest, abs=1.0)
+    assert "never entered" in (run.config.out_dir / "report.md").read_text()
+    assert np.isfinite(doc["metrics"]["orbit_distance_m"])
