@@ -14,7 +14,9 @@ truth). Variants:
 - ``default, no-fly zone``: the default with a 20 m no-fly zone on each route
   (:func:`no_fly_zone`: on the orbit 40 % into the route, away from the start), scored as
   above plus routes whose 50 Hz track entered it and the smallest clearance;
-- ``no terminal turn, no-fly zone``: that without the NMPC's terminal safe turn (what it buys).
+- ``no terminal turn, no-fly zone``: that without the NMPC's terminal safe turn (what it buys);
+- ``no zone escape, no-fly zone``: the default without the zone escape re-solve;
+- ``neither guard, no-fly zone``: without both (the layout of session 4).
 
 Per variant: routes flown, mean orbit distance and height error over the routes, the
 out-of-communication samples summed over routes and UAVs, UAV-routes with more than 2,
@@ -154,6 +156,9 @@ def run(quick: bool) -> dict[str, Any]:
         ("LVFG", params, None, "lvfg", False, {}),
         ("default, no-fly zone", params, None, "nmpc", True, {}),
         ("no terminal turn, no-fly zone", params, None, "nmpc", True, {"terminal_turn": False}),
+        ("no zone escape, no-fly zone", params, None, "nmpc", True, {"zone_escape": False}),
+        ("neither guard, no-fly zone", params, None, "nmpc", True,
+         {"terminal_turn": False, "zone_escape": False}),
     ]
     if quick:
         variants = [variants[0], variants[3], variants[4]]
