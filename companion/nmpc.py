@@ -525,6 +525,7 @@ class Nmpc:
         states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
         escaped = False
         if (self._zone_escape and inp.no_fly and guess is None
+                and elapsed < 0.5 * self._deadline_s  # (room for a second solve)
                 and zone_entry_m(states, inp.no_fly) > 0.0):
             alt = self._escape(z, controls)
             if alt is not None:
