@@ -33,9 +33,11 @@ import numpy as np
 
 from companion.clock import MonotonicClock
 from companion.datatypes import OrbitLookup, VehicleState
+from companion.frames import bank_to_turn_rate
 from companion.params import Params, ParamsError, load_params
 
 PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
+G = 9.80665
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,7 +273,7 @@ ARDUPILOT_RULES = (
         "at or above envelope.bank_max_deg, or the autopilot clips the turns the NMPC plans"), "deg"),
 )
 # --- PX4 parameters: one verdict each (names, units and stock defaults from PX4's parameter
-# reference, 1.14-1.15: COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0, FW_AIRSPD_MIN 10 / MAX 20 /
+# reference, 1.14-1.15: COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0, FW_AIRSPD_MIN 10 / MAX 20 / TRIM 15 /
 # STALL 7 m/s, FW_R_LIM 50 deg, FW_P_LIM_MAX 30 deg)
 PX4_STREAM_HZ = 10.0  # the PX4 adapter's setpoint stream (companion.adapters.px4.DEFAULT_STREAM_HZ)
 OF_LOSS_MAX_S = 2.0  # a dead companion must be noticed this fast
@@ -350,6 +352,22 @@ def _px4_airspd_stall(v: float, p: Params) -> tuple[str, str]:
                   "no stall in the steepest allowed turn")
 
 
+def _px4_airspd_trim(v: float, p: Params) -> tuple[str, str]:
+    """The hand-back (DO_ORBIT at r_d, no speed given) circles at trim: a trim speed whose
+    tightest turn at the envelope's bank is wider than r_d circles wide of the orbit."""
+    if v <= 0.0:
+        return FAIL, "must be > 0: set FW_AIRSPD_TRIM to the airframe's cruise speed"
+    r_d, b = p.orbit.r_d_m, p.envelope.bank_max_deg
+    turn = v / bank_to_turn_rate(math.radians(b), v)
+    if turn > r_d + F32_TOL:
+        return WARN, (f"turns no tighter than {turn:.0f} m at bank_max {b:g} deg, wider than the "
+                      f"{r_d:g} m orbit PX4 is handed back (DO_ORBIT flies at trim): it circles "
+                      f"wide of the orbit; trim <= {math.sqrt(r_d * G * math.tan(math.radians(b))):.1f} "
+                      "m/s keeps it")
+    return PASS, (f"its tightest turn at bank_max {b:g} deg, {turn:.0f} m, fits the {r_d:g} m "
+                  "orbit PX4 is handed back (DO_ORBIT flies at trim)")
+
+
 def _px4_roll_lim(v: float, p: Params) -> tuple[str, str]:
     b = p.envelope.bank_max_deg
     if v < b - F32_TOL:
@@ -381,6 +399,7 @@ PX4_RULES = (
     Px4Rule("FW_AIRSPD_MIN", "m/s", _px4_airspd_min),
     Px4Rule("FW_AIRSPD_MAX", "m/s", _px4_airspd_max),
     Px4Rule("FW_AIRSPD_STALL", "m/s", _px4_airspd_stall),
+    Px4Rule("FW_AIRSPD_TRIM", "m/s", _px4_airspd_trim),
     Px4Rule("FW_R_LIM", "deg", _px4_roll_lim),
     Px4Rule("FW_P_LIM_MAX", "deg", _px4_pitch_lim),
 )

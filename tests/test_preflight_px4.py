@@ -16,7 +16,8 @@ from tests.test_preflight_emulator import emulator
 
 # A PX4 fit for the default envelope (airspeed 12-30 m/s, bank 50 deg, climb 5 m/s)
 FIT_PX4 = {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 5.0, "FW_AIRSPD_MIN": 10.0,
-           "FW_AIRSPD_MAX": 30.0, "FW_AIRSPD_STALL": 7.0, "FW_R_LIM": 50.0, "FW_P_LIM_MAX": 30.0}
+           "FW_AIRSPD_MAX": 30.0, "FW_AIRSPD_STALL": 7.0, "FW_AIRSPD_TRIM": 15.0, "FW_R_LIM": 50.0,
+           "FW_P_LIM_MAX": 30.0}
 
 
 def px4_check(params, ap_params: dict[str, float]):
@@ -69,6 +70,10 @@ def test_fit_px4_passes_every_parameter(params):
                                           "the steepest allowed turn at the slowest allowed speed "
                                           "stalls; raise airspeed_min_m_s to >= 12.5"),
         ({"FW_AIRSPD_STALL": 0.0}, FAIL, "must be > 0"),
+        ({"FW_AIRSPD_TRIM": 26.0}, WARN, "turns no tighter than 58 m at bank_max 50 deg, wider than "
+                                         "the 45 m orbit PX4 is handed back (DO_ORBIT flies at "
+                                         "trim): it circles wide of the orbit; trim <= 22.9 m/s"),
+        ({"FW_AIRSPD_TRIM": 0.0}, FAIL, "must be > 0"),
         ({"FW_R_LIM": 45.0}, WARN, "below envelope.bank_max_deg 50 deg: the attitude method's "
                                    "setpoints bypass it"),
         ({"FW_P_LIM_MAX": 20.0}, FAIL, "below asin(climb_max 5 / airspeed_min 12) = 24.6 deg"),
@@ -130,5 +135,6 @@ def test_emulator_px4_stock_warns_and_a_fit_setup_passes(capsys, good_table, zen
                                extra=("--autopilot", "px4"))
     assert rc == 0 and v == ALL_PASS, out
     assert "COM_OBL_RC_ACT 5, FW_AIRSPD_MIN 10 m/s, FW_AIRSPD_MAX 30 m/s, FW_AIRSPD_STALL 7 m/s, " \
-           "FW_R_LIM 50 deg, FW_P_LIM_MAX 30 deg" in out
+           "FW_AIRSPD_TRIM 20 m/s, FW_R_LIM 50 deg, FW_P_LIM_MAX 30 deg" in out
+    assert "[PASS] FW_AIRSPD_TRIM = 20 m/s its tightest turn at bank_max 50 deg, 34 m, fits" in out
     assert out.count("[PASS] ") == 6 + len(PX4_RULES) and "FIT TO FLY: all 6 checks passed\n" in out
