@@ -158,6 +158,13 @@ def load_no_fly(path: str | Path, origin: GeoOrigin | None) -> NoFlyZones:
     return parse_no_fly(doc, origin, str(p))
 
 
+def check_guidance(zones: NoFlyZones, guidance: str) -> None:
+    """Zones need the NMPC: LVFG does not avoid them (NoFlyError otherwise)."""
+    if zones.zones and guidance != "nmpc":
+        raise NoFlyError(f"{zones.path}: --guidance {guidance} does not avoid no-fly zones; "
+                         "fly them with --guidance nmpc")
+
+
 def clearance_m(x_m: float, y_m: float, zones: tuple[NoFlyZone, ...]) -> float | None:
     """The smallest horizontal distance from (x, y) to a zone's edge (< 0: inside), or None."""
     if not zones:
@@ -165,4 +172,5 @@ def clearance_m(x_m: float, y_m: float, zones: tuple[NoFlyZone, ...]) -> float |
     return min(math.hypot(x_m - z.centre_x_m, y_m - z.centre_y_m) - z.radius_m for z in zones)
 
 
-__all__ = ["MAX_ZONES", "NoFlyError", "NoFlyZones", "clearance_m", "load_no_fly", "parse_no_fly"]
+__all__ = ["MAX_ZONES", "NoFlyError", "NoFlyZones", "check_guidance", "clearance_m", "load_no_fly",
+           "parse_no_fly"]

@@ -293,15 +293,12 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
     origin = umap.origin
     zone_args: list[str] = []
     if cfg.no_fly_path is not None:
-        from companion.no_fly import NoFlyError, load_no_fly
+        from companion.no_fly import NoFlyError, check_guidance, load_no_fly
 
         try:
-            zones = load_no_fly(cfg.no_fly_path, origin)
+            check_guidance(load_no_fly(cfg.no_fly_path, origin), cfg.guidance)
         except NoFlyError as exc:
-            raise MissionError(str(exc)) from None
-        if zones.zones and cfg.guidance != "nmpc":
-            raise MissionError(f"--no-fly: {cfg.guidance.upper()} does not avoid no-fly zones "
-                               "(fly them with --guidance nmpc)")
+            raise MissionError(f"--no-fly {exc}") from None
         kept = logs_dir / "no_fly.toml"  # the report reads the zones from here
         kept.write_bytes(cfg.no_fly_path.read_bytes())
         zone_args = ["--no-fly", str(kept)]

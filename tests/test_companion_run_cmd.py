@@ -82,12 +82,11 @@ def test_no_autopilot_exits_3(table, capsys):
     assert "no autopilot" in capsys.readouterr().err
 
 
-def test_runs_against_a_scripted_autopilot_and_reports(table, tmp_path):
-    """A real process: heartbeat from comp 191, waits (no track: nothing commanded), STATUSTEXT
-    of its state, per-tick JSON lines, a tlog, and a clean stop after --max-ticks."""
+def run_against_scripted(table, over: dict[str, str],
+                         connect_s: float = 10.0) -> tuple[int, str, ScriptedAutopilot]:
+    """``relay-companion run`` as a real process against a scripted autopilot over UDP (its
+    telemetry fed until the run ends) -> (exit code, stderr, the autopilot, for what it heard)."""
     port = free_udp_port()
-    log = tmp_path / "ticks.jsonl"
-    tlog = tmp_path / "c.tlog"
     with ScriptedAutopilot(port) as peer:
         stop = threading.Event()
 
@@ -98,15 +97,14 @@ def test_runs_against_a_scripted_autopilot_and_reports(table, tmp_path):
 
         proc = subprocess.Popen(
             [sys.executable, "-m", "companion.cli", *base(table, **{
-                "--mavlink": f"udpout:127.0.0.1:{port}", "--max-ticks": "4",
-                "--wait-autopilot": "20", "--log": str(log), "--tlog": str(tlog),
-                "--guidance": "lvfg", "--origin": f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},0"})],
+                "--mavlink": f"udpout:127.0.0.1:{port}",
+                "--origin": f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},0", **over})],
             stderr=subprocess.PIPE, text=True)
         th = threading.Thread(target=feed, daemon=True)
         try:
-            peer.wait_connected(10.0)
+            peer.wait_connected(connect_s)
             th.start()
-            rc = proc.wait(timeout=60)
+            rc = proc.wait(timeout=60 + connect_s)
         finally:
             stop.set()
             if th.is_alive():
@@ -114,6 +112,17 @@ def test_runs_against_a_scripted_autopilot_and_reports(table, tmp_path):
             if proc.poll() is None:
                 proc.kill()
         err = proc.stderr.read()
+    return rc, err, peer
+
+
+def test_runs_against_a_scripted_autopilot_and_reports(table, tmp_path):
+    """A real process: heartbeat from comp 191, waits (no track: nothing commanded), STATUSTEXT
+    of its state, per-tick JSON lines, a tlog, and a clean stop after --max-ticks."""
+    log = tmp_path / "ticks.jsonl"
+    tlog = tmp_path / "c.tlog"
+    rc, err, peer = run_against_scripted(table, {
+        "--max-ticks": "4", "--wait-autopilot": "20", "--log": str(log), "--tlog": str(tlog),
+        "--guidance": "lvfg"})
     assert rc == 0, err
     summary = json.loads(err.strip().splitlines()[-1])
     assert summary["state"] == "waiting" and summary["counters"]["ticks"] == 4
@@ -157,32 +166,7 @@ def test_runs_with_no_fly_zones_built_into_the_nmpc(table, tmp_path):
     zones = tmp_path / "z.toml"
     zones.write_text('[[zone]]\nname = "depot"\nx_m = 500\ny_m = 500\nradius_m = 40\n'
                      '[[zone]]\nx_m = -500\ny_m = 500\nradius_m = 40\n')
-    port = free_udp_port()
-    with ScriptedAutopilot(port) as peer:
-        stop = threading.Event()
-
-        def feed():
-            while not stop.is_set():
-                peer.send_telemetry()
-                peer.poll(0.05)
-
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", *base(table, **{
-                "--mavlink": f"udpout:127.0.0.1:{port}", "--max-ticks": "2",
-                "--wait-autopilot": "60", "--no-fly": str(zones),
-                "--origin": f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},0"})],
-            stderr=subprocess.PIPE, text=True)
-        th = threading.Thread(target=feed, daemon=True)
-        try:
-            peer.wait_connected(60.0)
-            th.start()
-            rc = proc.wait(timeout=120)
-        finally:
-            stop.set()
-            if th.is_alive():
-                th.join(timeout=5)
-            if proc.poll() is None:
-                proc.kill()
-        err = proc.stderr.read()
+    rc, err, _ = run_against_scripted(table, {"--max-ticks": "2", "--wait-autopilot": "60",
+                                              "--no-fly": str(zones)}, connect_s=60.0)
     assert rc == 0, err
     assert "(2 NMPC zone slots): depot: (500, 500) m, r 40 m; zone 2:" in err

@@ -31,7 +31,7 @@ from companion.guidance import Guidance
 from companion.loop import Companion
 from companion.lvfg import Lvfg
 from companion.mavlink_link import LinkConfigError, MavlinkLink, parse_connection
-from companion.no_fly import NoFlyError, NoFlyZones, load_no_fly
+from companion.no_fly import NoFlyError, NoFlyZones, check_guidance, load_no_fly
 from companion.orbit_table import OrbitTable, TableError
 from companion.params import ParamsError, default_params_path, load_params
 from companion.signing import SigningError, load_signing
@@ -186,11 +186,9 @@ def _zones(args: argparse.Namespace, origin: GeoOrigin) -> NoFlyZones:
         return NoFlyZones("", (), ())
     try:
         zones = load_no_fly(args.no_fly, origin)
+        check_guidance(zones, args.guidance)
     except NoFlyError as exc:
-        raise InputError(str(exc)) from None
-    if zones.zones and args.guidance != "nmpc":
-        raise InputError(f"--no-fly {args.no_fly}: --guidance {args.guidance} does not avoid "
-                         "no-fly zones; fly them with --guidance nmpc")
+        raise InputError(f"--no-fly {exc}") from None
     return zones
 
 
