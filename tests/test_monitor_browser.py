@@ -70,7 +70,12 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
     params = load_default_params()
     clock = ManualClock(1000.0)
     gcs = (60.0, 60.0, 10.0)
-    st = MonitorState(clock, stale_s=3.0, gcs_xyz=gcs, link=exact_link(umap, params.feasible.r_com_max_m))
+    from companion.guidance import NoFlyZone
+    from companion.no_fly import NoFlyZones
+
+    zones = NoFlyZones("z.toml", ("depot",), (NoFlyZone(250.0, 150.0, 12.0),))
+    st = MonitorState(clock, stale_s=3.0, gcs_xyz=gcs, link=exact_link(umap, params.feasible.r_com_max_m),
+                      no_fly=zones)
     ep = f"tcp/127.0.0.1:{free_port()}"
     mission = "browser"
     with open_session(ZenohOptions(mode="peer", listen=(ep,))) as mon_s, open_session(
@@ -113,6 +118,9 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "no companion: yes")
         assert page.inner_text("#uav-u1 .leaves") == "no (companion)"  # no plan: no LOS verdict
         assert "solver_fail=1" in page.inner_text("#uavs")
+        # u1 reports a position inside the no-fly zone drawn on the map: flagged in its row
+        assert "IN NO-FLY depot" in page.inner_text("#uav-u1")
+        assert page.evaluate("window.monitorDebug.zonesDrawn") == 1
         chain = st.snapshot()["chain"]["state"]
         assert chain in ("connected", "broken")
         page.wait_for_function(f"document.getElementById('chain').innerText.toLowerCase() === '{chain}'",
@@ -177,3 +185,5 @@ def test_monitor_command_bad_input(capsys):
     assert "must be X,Y or X,Y,Z" in capsys.readouterr().err
     assert main(["monitor", "--map", "/nonexistent.geojson"]) == 2
     assert "cannot read map file" in capsys.readouterr().err
+    assert main(["monitor", "--no-fly", "/nonexistent.toml"]) == 2
+    assert "cannot read the no-fly zone file" in capsys.readouterr().err

@@ -128,6 +128,24 @@ def test_chain_uses_the_real_los_model():
     assert st.snapshot()["chain"]["path"] == ["GCS", "u1", "convoy"]
 
 
+def test_no_fly_zones_are_listed_and_a_uav_inside_one_is_flagged():
+    from companion.guidance import NoFlyZone
+    from companion.no_fly import NoFlyZones
+
+    clock = ManualClock(100.0)
+    zones = NoFlyZones("z.toml", ("depot", "school"),
+                       (NoFlyZone(0.0, 0.0, 20.0), NoFlyZone(100.0, 0.0, 5.0)))
+    st = MonitorState(clock, no_fly=zones)
+    st.on_status(KEY.format("u1"), status("u1", 1, position_m=(10.0, 5.0, 60.0)))
+    st.on_status(KEY.format("u2"), status("u2", 1, position_m=(50.0, 0.0, 60.0)))
+    st.on_status(KEY.format("u3"), status("u3", 1))  # no position: no verdict
+    s = st.snapshot()
+    assert s["no_fly"] == [{"name": "depot", "x_m": 0.0, "y_m": 0.0, "radius_m": 20.0},
+                           {"name": "school", "x_m": 100.0, "y_m": 0.0, "radius_m": 5.0}]
+    assert [u["in_no_fly"] for u in s["uavs"]] == ["depot", None, None]
+    assert MonitorState(clock).snapshot()["no_fly"] == []
+
+
 def test_relay_point_is_shown():
     st = MonitorState(ManualClock())
     rp = RelayPoint(100.0, 50.0, 60.0, 45.0, 0.8, (0.0, 0.0, 10.0), "case1")

@@ -16,6 +16,7 @@ import time
 
 from companion import messages as m
 from companion.clock import MonotonicClock
+from companion.no_fly import NoFlyError, load_no_fly
 from companion.params import ParamsError, default_params_path, load_params
 from companion.zenoh_session import (
     ZenohConfigError,
@@ -33,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission", default=None, help="mission name (default from params)")
     p.add_argument("--gcs", default=None, metavar="X,Y[,Z]",
                    help="GCS antenna position in the map's local metres, for the relay-chain indicator")
+    p.add_argument("--no-fly", default=None, metavar="FILE",
+                   help="no-fly zone file (the companions' --no-fly): drawn, and a UAV inside one "
+                        "is flagged")
     p.add_argument("--stale", type=float, default=3.0, help="data older than this (s) is shown stale")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     add_zenoh_arguments(p)
@@ -66,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.stale > 0:
             raise ValueError("--stale must be positive")
         umap = load_map(args.map) if args.map else load_default_map()
-    except (ParamsError, MapError, ValueError) as exc:
+        zones = load_no_fly(args.no_fly, umap.origin) if args.no_fly else None
+    except (ParamsError, MapError, NoFlyError, ValueError) as exc:
         return _err(str(exc))
     try:
         link = exact_link(umap, params.feasible.r_com_max_m)
@@ -75,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         link, note = None, f"LOS model unavailable ({exc})"
     state = MonitorState(MonotonicClock(), stale_s=args.stale, gcs_xyz=gcs,
                          convoy_antenna_m=params.feasible.convoy_antenna_height_m, link=link,
-                         link_note=note, r_com_max_m=params.feasible.r_com_max_m)
+                         link_note=note, r_com_max_m=params.feasible.r_com_max_m,
+                         no_fly=zones)
     try:
         session_cm = open_session(options_from_args(args))
     except ZenohConfigError as exc:

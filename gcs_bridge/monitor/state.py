@@ -21,6 +21,7 @@ import numpy as np
 
 from companion import messages as m
 from companion.clock import Clock
+from companion.no_fly import NoFlyZones
 
 #: link(a_xyz, b_xyz) -> True where the two points can talk (LOS within range)
 LinkFn = Callable[[tuple[float, float, float], tuple[float, float, float]], bool]
@@ -50,8 +51,10 @@ class MonitorState:
         link: LinkFn | None = None,
         link_note: str = "",
         r_com_max_m: float | None = None,
+        no_fly: NoFlyZones | None = None,
     ) -> None:
         self.clock = clock
+        self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
         self.stale_s = stale_s
         self.gcs_xyz = gcs_xyz
         self.convoy_antenna_m = convoy_antenna_m
@@ -253,7 +256,9 @@ class MonitorState:
                 failures = {k: v for k, v in (s.counters.items() if s else ())
                             if v and any(w in k.lower() for w in FAILURE_WORDS)}
                 los_in, los_leaves = self._los_check(u, now)
+                pos = s.position_m if s and s.position_m else None
                 uavs.append({
+                    "in_no_fly": None if pos is None else self._zone_at(pos[0], pos[1]),
                     "id": uid,
                     "alive": u.alive,
                     "state": s.state if s else None, "reason": s.reason if s else "",
@@ -283,8 +288,16 @@ class MonitorState:
                 "relay_point": None if self.relay_point is None else
                 {**self.relay_point, "age_s": rage, "stale": rage is None or rage > 10 * self.stale_s},
                 "chain": chain,
+                "no_fly": [{"name": n, "x_m": z.centre_x_m, "y_m": z.centre_y_m,
+                            "radius_m": z.radius_m}
+                           for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)],
                 "bad": dict(self.bad), "received": dict(self.received),
             }
+
+    def _zone_at(self, x_m: float, y_m: float) -> str | None:
+        """The no-fly zone (as given, not grown) a reported position is in, or None."""
+        return next((n for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)
+                     if math.hypot(x_m - z.centre_x_m, y_m - z.centre_y_m) < z.radius_m), None)
 
     def snapshot_json(self) -> bytes:
         return json.dumps(self.snapshot(), allow_nan=False, default=_jsonable).encode("utf-8")

@@ -5,7 +5,7 @@
   const PALETTE = ["#4cc9f0", "#f72585", "#b5e48c", "#ffd166", "#c77dff", "#90e0ef"];
   const canvas = document.getElementById("map");
   const ctx = canvas.getContext("2d");
-  const dbg = (window.monitorDebug = { buildingsDrawn: 0, frames: 0, updates: 0, lastState: null, errors: 0 });
+  const dbg = (window.monitorDebug = { buildingsDrawn: 0, zonesDrawn: 0, frames: 0, updates: 0, lastState: null, errors: 0 });
   let map = null, state = null;
   let view = { scale: 1, ox: 0, oy: 0, fitted: false };
   const colours = {};
@@ -178,6 +178,16 @@
       ctx.fillStyle = c; ctx.font = "bold 12px system-ui";
       ctx.fillText("convoy" + (t.stale ? " (stale)" : t.fix_ok ? "" : " (fix lost)"), X(p[0]) + 9, Y(p[1]) + 4);
     }
+    let nz = 0;
+    for (const z of state.no_fly || []) {  // no-fly zones (the companions' --no-fly file)
+      nz++;
+      ctx.beginPath(); ctx.arc(X(z.x_m), Y(z.y_m), z.radius_m * view.scale, 0, 2 * Math.PI);
+      ctx.fillStyle = "rgba(214, 40, 40, 0.25)"; ctx.fill();
+      ctx.strokeStyle = "#d62828"; ctx.lineWidth = 1.5; ctx.setLineDash([]); ctx.stroke();
+      ctx.fillStyle = "#ff6b6b"; ctx.font = "11px system-ui";
+      ctx.fillText("no-fly " + z.name, X(z.x_m) - 20, Y(z.y_m) + 4);
+    }
+    dbg.zonesDrawn = nz;
     const rp = state.relay_point;
     if (rp) {
       ctx.strokeStyle = rp.stale ? "#777" : "#e9c46a"; ctx.lineWidth = 1.5; ctx.setLineDash([3, 3]);
@@ -226,7 +236,8 @@
       tr.id = "uav-" + u.id;
       tr.className = u.stale ? "stale" : "";
       const tags = (u.stale ? '<span class="tag stale">STALE</span>' : "") +
-        (u.alive === false ? '<span class="tag offline">OFFLINE</span>' : "");
+        (u.alive === false ? '<span class="tag offline">OFFLINE</span>' : "") +
+        (u.in_no_fly ? '<span class="tag nofly">IN NO-FLY ' + esc(u.in_no_fly) + "</span>" : "");
       tr.innerHTML = '<td><span class="sw" style="background:' + colour(u.id) + '"></span>' + esc(u.id) + tags + "</td>" +
         '<td class="state"><span class="badge ' + esc(u.state || "unknown") + '">' + esc(u.state || "no status") + "</span></td>" +
         '<td class="in_area">' + areaCell(u.in_area_los, u.in_area, true) + "</td>" +
