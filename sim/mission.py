@@ -392,7 +392,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 mport = cfg.monitor_port or free_port()
                 mon = kids.start("monitor", [
                     *script("relay-gcs"), "monitor", "--port", str(mport), "--params",
-                    str(params_path), "--gcs", f"{gx},{gy},{gz}", *zc], critical=False)
+                    str(params_path), "--gcs", f"{gx},{gy},{gz}", *zone_args, *zc],
+                    critical=False)
                 got = wait_for(lambda: log_match(mon, r"on (http://\S+)") or not mon.alive(),
                                cfg.startup_timeout_s, "the operator monitor", kids)
                 if isinstance(got, re.Match):
