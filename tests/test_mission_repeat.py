@@ -154,6 +154,22 @@ def test_cli_accepts_repeat_and_guidance() -> None:
         ("case2",), ("lvfg", "nmpc"))
 
 
+def test_cli_refuses_no_fly_with_lvfg_and_a_bad_zone_file(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["case1", "--guidance", "lvfg"], ["case1", "--guidance", "both"], ["all"]):
+        with pytest.raises(ValueError, match="--no-fly needs --guidance nmpc"):
+            mission_cmd.plan(parser().parse_args([*argv, "--no-fly", "z.toml"]))
+    assert mission_cmd.plan(parser().parse_args(["all", "--guidance", "nmpc", "--no-fly",
+                                                 "z.toml"])) == (mission_cmd.CASES, ("nmpc",))
+    bad = tmp_path / "z.toml"
+    bad.write_text("[[zone]]\nx_m = 1\ny_m = 2\nradius_m = 0\n")
+    assert mission_cmd.run(parser().parse_args(["case1", "--no-fly", str(bad)])) == 2
+    assert "radius_m must be in (0, 5000]" in capsys.readouterr().err
+    assert mission_cmd.run(parser().parse_args(["case1", "--guidance", "lvfg", "--no-fly",
+                                                str(bad)])) == 2
+    assert "LVFG does not avoid no-fly zones" in capsys.readouterr().err
+
+
 class Fleet:
     """Stand-in for fly_one: records each flight, returns made-up metrics (or fails)."""
 

@@ -245,6 +245,16 @@ def plan(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]] | 
     return (args.case,), laws if args.guidance == "both" else (args.guidance or "nmpc",)
 
 
+def check_zones(args: argparse.Namespace) -> None:
+    """A --no-fly file is valid on the default map (ValueError naming file, zone and key)
+    before any table is built or process started."""
+    if getattr(args, "no_fly", None):
+        from companion.no_fly import load_no_fly
+        from gcs_bridge.urban import load_default_map
+
+        load_no_fly(args.no_fly, load_default_map().origin)  # NoFlyError is a ValueError
+
+
 def run(args: argparse.Namespace) -> int:
     from sim.mission_procs import MissionError
 
@@ -256,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         flights = plan(args)
+        check_zones(args)
     except ValueError as exc:
         print(f"relay-sim mission: {exc}", file=sys.stderr)
         return 2
