@@ -16,8 +16,8 @@ so the decision vector is the N controls plus the soft constraints' slacks), sol
   free, and the UAV flew into them; with one slack per group over the horizon, a zone
   entered at one stage was free at every other (held-out routes: -13.9 m), and with
   separation and zones sharing one per stage, zones were entered on 4 of 38 routes
-  (docs/benchmarks.md). An NMPC built with ``max_no_fly = 0`` (the companion's: the board
-  has no no-fly zone input) has no zone slacks;
+  (docs/benchmarks.md). An NMPC built with ``max_no_fly = 0`` (the companion's without
+  ``--no-fly``; with it, one slot per zone) has no zone slacks;
 - warm start by shifting the last solution one step (Eq. 39), initial guess Eq. 38;
 - optional wrong-way recovery (not in the paper; ``params.nmpc.q_circ`` > 0): a circulation
   term switched on while :attr:`Nmpc.circulation` (``companion.circulation``) says the UAV
