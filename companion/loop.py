@@ -40,7 +40,6 @@ from companion.guidance import (
     GuidanceInput,
     GuidanceOutput,
     GuidanceStatus,
-    NoFlyZone,
     PairPlan,
 )
 from companion.loop_ports import (
@@ -121,10 +120,7 @@ class Companion:
         # be built with at least this many slots); LVFG (the approach, a fallback) does not
         # know them. Inside/outside and the clearance logged are against the zones as given.
         self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
-        # what the guidance keeps out of: each zone grown by the autopilot's tracking error
-        pad = params.companion.no_fly_margin_m
-        self.guide_zones = tuple(NoFlyZone(z.centre_x_m, z.centre_y_m, z.radius_m + pad)
-                                 for z in self.no_fly.zones)
+        self.guide_zones = self.no_fly.grown(params.companion.no_fly_margin_m)
         self._inside: str | None = None  # the zone the UAV is in, as last said
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)

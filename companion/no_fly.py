@@ -54,6 +54,12 @@ class NoFlyZones:
     names: tuple[str, ...]
     zones: tuple[NoFlyZone, ...]
 
+    def grown(self, margin_m: float) -> tuple[NoFlyZone, ...]:
+        """What the NMPC keeps out of: each zone's radius + ``margin_m``
+        (``[companion] no_fly_margin_m``, the autopilot's tracking error)."""
+        return tuple(NoFlyZone(z.centre_x_m, z.centre_y_m, z.radius_m + margin_m)
+                     for z in self.zones)
+
     def describe(self) -> str:
         return "; ".join(f"{n}: ({z.centre_x_m:.0f}, {z.centre_y_m:.0f}) m, r {z.radius_m:g} m"
                          for n, z in zip(self.names, self.zones, strict=True)) or "none"

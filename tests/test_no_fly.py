@@ -45,6 +45,7 @@ def test_local_and_geodetic_centres_land_in_the_map_frame(tmp_path):
     assert z.zones[1].centre_y_m == pytest.approx(-80.0, abs=0.01)
     assert z.zones[1].radius_m == 30.0  # (an integer is a number too)
     assert "a: (10, 20) m, r 15 m" in z.describe()
+    assert z.grown(5.0) == (NoFlyZone(10.0, 20.0, 20.0), replace(z.zones[1], radius_m=35.0))
 
 
 def test_an_empty_file_is_no_zones(tmp_path):

@@ -95,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         c, zones = check_no_fly(args.no_fly, table)
         emit(c)
-        emit(check_solver(params, table, ticks=args.solver_ticks,
-                          no_fly=zones.zones if zones is not None else ()))
+        grown = (zones.grown(params.companion.no_fly_margin_m)
+                 if zones is not None and params is not None else ())
+        emit(check_solver(params, table, ticks=args.solver_ticks, no_fly=grown))
     finally:
         if table is not None:
             table.close()
