@@ -14,12 +14,13 @@ is fast but wrong shows up as a cost gap. At N = 6 the candidate solvers are com
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
 import numpy as np
 
-from companion.guidance import GuidanceInput, GuidanceOutput
+from companion.guidance import GuidanceInput, GuidanceOutput, NoFlyZone
 from companion.nmpc import Nmpc
 from companion.params import Params, load_default_params
 from sim.kinematic import SyntheticOrbitSource, initial_states, run_closed_loop, straight_route
@@ -59,8 +60,17 @@ class _Recorder:
         return out
 
 
-# the companion's build (relay-companion run, preflight): no zone slots, no zone input on board
+# the companion's build (relay-companion run, preflight) without --no-fly: no zone slots
 ONBOARD: dict[str, Any] = {"max_no_fly": 0}
+# with --no-fly, one slot per zone: one 15 m zone on the orbit 40 % into the loop
+ZONE_ON_ORBIT = "zone on orbit"
+
+
+def _zone_on_orbit(params: Params, dur_s: float) -> tuple[NoFlyZone, ...]:
+    t = 0.4 * dur_s
+    cx = 6.0 * t * math.cos(0.4) + 12.0
+    cy = 6.0 * t * math.sin(0.4) - 6.0
+    return (NoFlyZone(cx, cy + params.orbit.r_d_m, 15.0),)
 
 
 def _loop(params: Params, ticks: int, **kw: Any) -> tuple[list[_Recorder], float]:
@@ -72,9 +82,10 @@ def _loop(params: Params, ticks: int, **kw: Any) -> tuple[list[_Recorder], float
     x0 = initial_states(np.array([0.0, 0.0]), 50.0, 55.0, 18.0, (0.3, 2.6))
     # the NMPC's own solve_time_s is thread CPU time (what the solver costs, free of the
     # preemption of a shared box); the recorder keeps the wall time around the call too
+    zones = _zone_on_orbit(params, dur) if kw.pop(ZONE_ON_ORBIT, False) else ()
     recs = [_Recorder(Nmpc(params, timer=time.thread_time, **kw)) for _ in range(2)]
     t0 = time.perf_counter()
-    run_closed_loop(recs, route, src, params, duration_s=dur, x0=x0)
+    run_closed_loop(recs, route, src, params, duration_s=dur, x0=x0, no_fly=zones)
     return recs, time.perf_counter() - t0
 
 
@@ -108,7 +119,9 @@ def _stats(recs: list[_Recorder]) -> dict[str, Any]:
     return {"median_ms": float(np.median(cpu)), "p99_ms": float(np.percentile(cpu, 99)),
             "max_ms": float(cpu.max()), "wall_median_ms": float(np.median(wall)),
             "wall_p99_ms": float(np.percentile(wall, 99)), "first_tick_wall_ms": first,
-            "n": int(cpu.size), "status": kinds}
+            "n": int(cpu.size), "status": kinds,
+            "zone_escape_tries": sum(r.inner.counters.zone_escape_tries for r in recs),
+            "zone_escapes": sum(r.inner.counters.zone_escapes for r in recs)}
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -141,6 +154,8 @@ def run(quick: bool) -> dict[str, Any]:
         "sqpmethod+daqp, Gauss-Newton, C code (default)": {},
         "the same with 4 no-fly zone slots (the kinematic cases' build), none set": {
             "max_no_fly": 4},
+        "the same with 1 zone slot and a 15 m zone on the orbit (--no-fly, zone escape on)": {
+            "max_no_fly": 1, ZONE_ON_ORBIT: True},
         "sqpmethod+daqp, Gauss-Newton, interpreted": {"backend": "interpreted"},
         "sqpmethod+qrqp, Gauss-Newton, interpreted": {"backend": "interpreted", "qpsol": "qrqp"},
         "sqpmethod+daqp, exact Hessian, interpreted": {"backend": "interpreted", "hessian": "exact"},
