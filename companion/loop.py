@@ -308,9 +308,7 @@ class Companion:
         """Count the ticks spent inside a no-fly zone; say each entry and exit (a warning)."""
         if not self.no_fly.zones or state is None:
             return
-        inside = next((n for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)
-                       if math.hypot(state.x_m - z.centre_x_m, state.y_m - z.centre_y_m)
-                       < z.radius_m), None)
+        inside = self.no_fly.zone_at(state.x_m, state.y_m)
         if inside is not None:
             self.counters.no_fly_inside += 1
         if inside != self._inside:

@@ -60,6 +60,11 @@ class NoFlyZones:
         return tuple(NoFlyZone(z.centre_x_m, z.centre_y_m, z.radius_m + margin_m)
                      for z in self.zones)
 
+    def zone_at(self, x_m: float, y_m: float) -> str | None:
+        """The name of the zone (as given, not grown) that (x, y) is inside, or None."""
+        return next((n for n, z in zip(self.names, self.zones, strict=True)
+                     if math.hypot(x_m - z.centre_x_m, y_m - z.centre_y_m) < z.radius_m), None)
+
     def describe(self) -> str:
         return "; ".join(f"{n}: ({z.centre_x_m:.0f}, {z.centre_y_m:.0f}) m, r {z.radius_m:g} m"
                          for n, z in zip(self.names, self.zones, strict=True)) or "none"

@@ -33,11 +33,10 @@ import numpy as np
 
 from companion.clock import MonotonicClock
 from companion.datatypes import OrbitLookup, VehicleState
-from companion.frames import bank_to_turn_rate
+from companion.frames import G_M_S2, bank_to_turn_rate
 from companion.params import Params, ParamsError, load_params
 
 PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
-G = 9.80665
 
 
 @dataclass(frozen=True, slots=True)
@@ -362,7 +361,7 @@ def _px4_airspd_trim(v: float, p: Params) -> tuple[str, str]:
     if turn > r_d + F32_TOL:
         return WARN, (f"turns no tighter than {turn:.0f} m at bank_max {b:g} deg, wider than the "
                       f"{r_d:g} m orbit PX4 is handed back (DO_ORBIT flies at trim): it circles "
-                      f"wide of the orbit; trim <= {math.sqrt(r_d * G * math.tan(math.radians(b))):.1f} "
+                      f"wide of the orbit; trim <= {math.sqrt(r_d * G_M_S2 * math.tan(math.radians(b))):.1f} "
                       "m/s keeps it")
     return PASS, (f"its tightest turn at bank_max {b:g} deg, {turn:.0f} m, fits the {r_d:g} m "
                   "orbit PX4 is handed back (DO_ORBIT flies at trim)")

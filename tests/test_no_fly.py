@@ -19,7 +19,7 @@ from companion.frames import GeoOrigin
 from companion.guidance import NoFlyZone
 from companion.loop import Companion
 from companion.lvfg import Lvfg
-from companion.no_fly import MAX_ZONES, NoFlyError, clearance_m, load_no_fly
+from companion.no_fly import MAX_ZONES, NoFlyError, NoFlyZones, clearance_m, load_no_fly
 from sim.scenarios import scenario
 from tests._companion_peer import ORIGIN
 from tests.conftest import ROOT
@@ -110,6 +110,12 @@ def test_unreadable_or_binary_files_are_refused(tmp_path):
     p.write_bytes(b"\xff\xfe\x00zone")
     with pytest.raises(NoFlyError, match="not a UTF-8 text file"):
         load_no_fly(p, ORIGIN)
+
+
+def test_zone_at_names_the_zone_as_given():
+    z = NoFlyZones("f", ("a", "b"), (NoFlyZone(0.0, 0.0, 10.0), NoFlyZone(30.0, 0.0, 10.0)))
+    assert [z.zone_at(x, 0.0) for x in (0.0, 9.9, 10.1, 25.0, 45.0)] == ["a", "a", None, "b", None]
+    assert NoFlyZones("", (), ()).zone_at(0.0, 0.0) is None
 
 
 def test_clearance():

@@ -258,7 +258,7 @@ class MonitorState:
                 los_in, los_leaves = self._los_check(u, now)
                 pos = s.position_m if s and s.position_m else None
                 uavs.append({
-                    "in_no_fly": None if pos is None else self._zone_at(pos[0], pos[1]),
+                    "in_no_fly": None if pos is None else self.no_fly.zone_at(pos[0], pos[1]),
                     "id": uid,
                     "alive": u.alive,
                     "state": s.state if s else None, "reason": s.reason if s else "",
@@ -293,11 +293,6 @@ class MonitorState:
                            for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)],
                 "bad": dict(self.bad), "received": dict(self.received),
             }
-
-    def _zone_at(self, x_m: float, y_m: float) -> str | None:
-        """The no-fly zone (as given, not grown) a reported position is in, or None."""
-        return next((n for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)
-                     if math.hypot(x_m - z.centre_x_m, y_m - z.centre_y_m) < z.radius_m), None)
 
     def snapshot_json(self) -> bytes:
         return json.dumps(self.snapshot(), allow_nan=False, default=_jsonable).encode("utf-8")
