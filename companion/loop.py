@@ -316,7 +316,7 @@ class Companion:
                     else f"relay {self.uav_id}: out of no-fly zone {self._inside}")
             log.warning("%s", text)
             if not self.link.silent():
-                self.link.statustext(SEVERITY_WARNING, text[:50])
+                self.link.statustext(SEVERITY_WARNING, text)
             self._inside = inside
 
     def _aim_loiter(self, adapter: Adapter, lookup: OrbitLookup) -> None:
