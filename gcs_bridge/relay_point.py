@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion import messages as m
+from companion.guidance import NoFlyZone
 from companion.params import Params
 from gcs_bridge.routes import Route
 
@@ -198,7 +199,11 @@ def candidate_heights(umap: Any, params: Params, search: RelaySearch) -> FloatAr
 
 def find_relay_point(umap: Any, gcs_xyz: tuple[float, float, float], orbits: FollowerOrbits,
                      params: Params, search: RelaySearch | None = None, *, route_name: str = "",
-                     visible: VisibleFn | None = None) -> RelayPoint:
+                     visible: VisibleFn | None = None,
+                     no_fly: tuple[NoFlyZone, ...] = ()) -> RelayPoint:
+    """The relay UAV's loiter circle (``no_fly``: only circles clear of every zone, each
+    grown by ``[companion] no_fly_margin_m``, as the companions keep them: the relay UAV's own
+    autopilot flies its loiter)."""
     srch = search or RelaySearch()
     vis = visible or _visible()
     r_com = params.feasible.r_com_max_m
@@ -219,6 +224,16 @@ def find_relay_point(umap: Any, gcs_xyz: tuple[float, float, float], orbits: Fol
     cand = cand[vis(umap, g, cand, r_com)]
     if len(cand) == 0:
         raise RelayPointError("no candidate loiter point has LOS to the GCS within range")
+    if no_fly:
+        pad = params.companion.no_fly_margin_m
+        clear = np.ones(len(cand), dtype=bool)
+        for z in no_fly:
+            clear &= (np.hypot(cand[:, 0] - z.centre_x_m, cand[:, 1] - z.centre_y_m)
+                      >= radius + z.radius_m + pad)
+        cand = cand[clear]
+        if len(cand) == 0:
+            raise RelayPointError(f"every loiter circle with LOS to the GCS crosses a no-fly zone "
+                                  f"(grown by no_fly_margin_m {pad:g} m)")
     # stage 1, every n-th sample: LOS candidate centre - orbit centre (exact), times the share
     # of (relay phase, follower phase) pairs within range of the GCS and of a follower
     ks = np.flatnonzero(orbits.ok)[:: max(1, srch.coarse_every)]

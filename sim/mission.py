@@ -323,7 +323,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 rp_child = kids.start("relay-point", [
                     *script("relay-gcs"), "relay-point", "--gcs", f"{gx},{gy},{gz}",
                     *route_args(cfg.case), "--params", str(params_path), "--no-chain",
-                    "--out", str(relay_json), "--publish", *zc], critical=False)
+                    "--out", str(relay_json), "--publish", *zone_args, *zc], critical=False)
             # 3. the world
             # the following UAVs are set up as `relay-companion preflight` demands of a real
             # autopilot: a bank limit above the envelope's (ArduPlane's default is 45 deg)

@@ -4,6 +4,7 @@ small synthetic city with the real orbit and LOS code (gcs_bridge.orbit / feasib
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import subprocess
@@ -106,6 +107,23 @@ def test_no_relay_point_errors(setup):
         find_relay_point(umap, GCS, dead, params)
 
 
+def test_the_relay_circle_keeps_clear_of_no_fly_zones(setup):
+    from companion.guidance import NoFlyZone
+
+    umap, params, orbits = setup
+    search = RelaySearch(grid_step_m=25.0)
+    free = find_relay_point(umap, GCS, orbits, params, search)
+    zone = NoFlyZone(free.x_m, free.y_m, 15.0)  # right on the point chosen without zones
+    rp = find_relay_point(umap, GCS, orbits, params, search, no_fly=(zone,))
+    pad = params.companion.no_fly_margin_m
+    assert math.hypot(rp.x_m - zone.centre_x_m, rp.y_m - zone.centre_y_m) >= (
+        rp.radius_m + zone.radius_m + pad)
+    assert 0.0 < rp.coverage <= free.coverage  # a worse place, but still a relay
+    with pytest.raises(RelayPointError, match="crosses a no-fly zone"):
+        find_relay_point(umap, GCS, orbits, params, search,
+                         no_fly=(NoFlyZone(GCS[0], GCS[1], 400.0),))
+
+
 def test_relay_payload_roundtrip_and_rejections():
     rp = RelayPoint(1.0, 2.0, 60.0, 45.0, 0.5, (0.0, 0.0, 10.0), "r", 51.9, 4.4, 60.0)
     assert decode_relay_point(encode_relay_point(rp)) == rp
@@ -178,3 +196,7 @@ def test_relay_point_command_bad_input(capsys, tmp_path):
     r.write_text("t_s,x_m,y_m\n0,0,0\n1,1,0\n")
     assert main(["relay-point", "--gcs", "0,0", "--route", str(r), "--grid", "0"]) == 2
     assert "--grid must be positive" in capsys.readouterr().err
+    bad = tmp_path / "z.toml"
+    bad.write_text("[[zone]]\nx_m = 1\nradius_m = 5\n")
+    assert main(["relay-point", "--gcs", "0,0", "--route", str(r), "--no-fly", str(bad)]) == 2
+    assert "needs lat_deg and lon_deg, or x_m and y_m" in capsys.readouterr().err

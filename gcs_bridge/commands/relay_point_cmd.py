@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.no_fly import load_no_fly
 from companion.params import ParamsError, default_params_path, load_params
 from companion.zenoh_session import (
     ZenohConfigError,
@@ -53,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", type=float, default=25.0, help="candidate grid step (m)")
     p.add_argument("--height-step", type=float, default=15.0, help="candidate height step (m)")
     p.add_argument("--radius", type=float, default=None, help="relay loiter radius (m; default orbit r_d)")
+    p.add_argument("--no-fly", default=None, metavar="FILE",
+                   help="no-fly zone file (the companions' --no-fly): the loiter circle keeps "
+                        "clear of every zone, grown by companion.no_fly_margin_m")
     p.add_argument("--no-chain", action="store_true", help="skip the chain-connectivity figure")
     p.add_argument("--out", default=None, help="write the relay point (and figures) as JSON here")
     p.add_argument("--publish", action="store_true", help="publish it on Zenoh <mission>/relay/point (1 Hz, also answers queries)")
@@ -77,9 +81,10 @@ def run(args: argparse.Namespace) -> int:
             if not getattr(args, name) > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive")
         umap = load_map(args.map) if args.map else load_default_map()
+        zones = load_no_fly(args.no_fly, umap.origin).zones if args.no_fly else ()
         mission = args.mission or params.mission.name
         key = key_relay_point(mission)
-    except (ParamsError, RouteError, MapError, ValueError) as exc:
+    except (ParamsError, RouteError, MapError, ValueError) as exc:  # (NoFlyError too)
         return _err(str(exc))
     t0 = time.monotonic()
     print(f"route {route.name}: {route.duration_s:.0f} s, {route.length_m:.0f} m; GCS at "
@@ -88,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  {int(orbits.ok.sum())}/{len(orbits.ok)} samples have a feasible orbit; searching ...", flush=True)
     search = RelaySearch(grid_step_m=args.grid, height_step_m=args.height_step, radius_m=args.radius)
     try:
-        rp = find_relay_point(umap, gcs, orbits, params, search, route_name=route.name)
+        rp = find_relay_point(umap, gcs, orbits, params, search, route_name=route.name,
+                              no_fly=zones)
     except RelayPointError as exc:
         print(f"relay-gcs relay-point: no relay point: {exc}", file=sys.stderr)
         return 1
