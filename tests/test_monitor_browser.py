@@ -121,6 +121,16 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         # u1 reports a position inside the no-fly zone drawn on the map: flagged in its row
         assert "IN NO-FLY depot" in page.inner_text("#uav-u1")
         assert page.evaluate("window.monitorDebug.zonesDrawn") == 1
+        # ...and really painted: red pixels on a ring inside the 12 m zone (the UAV marker sits
+        # at its centre), whatever the zoom (drawn at least 6 px wide)
+        red = page.evaluate("""() => { const c = document.getElementById('map');
+            const [cx, cy, s] = window.monitorDebug.toCanvas(250, 150); const r = 0.8 * Math.max(6, 12 * s);
+            const g = c.getContext('2d'); let k = 0;
+            for (let i = 0; i < 16; i++) { const a = 2 * Math.PI * i / 16;
+              const d = g.getImageData(Math.round(cx + r * Math.cos(a)), Math.round(cy + r * Math.sin(a)), 1, 1).data;
+              if (d[0] > 120 && d[0] > 2 * d[1]) k++; }
+            return k; }""")
+        assert red >= 10, red
         chain = st.snapshot()["chain"]["state"]
         assert chain in ("connected", "broken")
         page.wait_for_function(f"document.getElementById('chain').innerText.toLowerCase() === '{chain}'",

@@ -49,6 +49,7 @@
   }
   const X = (x) => view.ox + view.scale * x;
   const Y = (y) => view.oy - view.scale * y;
+  dbg.toCanvas = (x, y) => [X(x), Y(y), view.scale];  // map m -> canvas px (tests)
 
   function resize() {
     const r = canvas.getBoundingClientRect();
@@ -181,11 +182,13 @@
     let nz = 0;
     for (const z of state.no_fly || []) {  // no-fly zones (the companions' --no-fly file)
       nz++;
-      ctx.beginPath(); ctx.arc(X(z.x_m), Y(z.y_m), z.radius_m * view.scale, 0, 2 * Math.PI);
-      ctx.fillStyle = "rgba(214, 40, 40, 0.25)"; ctx.fill();
-      ctx.strokeStyle = "#d62828"; ctx.lineWidth = 1.5; ctx.setLineDash([]); ctx.stroke();
-      ctx.fillStyle = "#ff6b6b"; ctx.font = "11px system-ui";
-      ctx.fillText("no-fly " + z.name, X(z.x_m) - 20, Y(z.y_m) + 4);
+      // never smaller than 6 px, so a 20 m zone stays visible at the whole-map zoom
+      const rz = Math.max(6, z.radius_m * view.scale);
+      ctx.beginPath(); ctx.arc(X(z.x_m), Y(z.y_m), rz, 0, 2 * Math.PI);
+      ctx.fillStyle = "rgba(230, 40, 40, 0.45)"; ctx.fill();
+      ctx.strokeStyle = "#ff3b3b"; ctx.lineWidth = 2.5; ctx.setLineDash([]); ctx.stroke();
+      ctx.fillStyle = "#ff8080"; ctx.font = "bold 12px system-ui";
+      ctx.fillText("no-fly " + z.name, X(z.x_m) + rz + 4, Y(z.y_m) + 4);
     }
     dbg.zonesDrawn = nz;
     const rp = state.relay_point;
