@@ -11,6 +11,8 @@ truth). Variants:
 - ``k = 2, no preview``: that, with the table's heights inflated by 2 GP std instead of the
   default's k (the defaults of session 3);
 - ``LVFG``: the baseline on the default table;
+- ``N = 12``, ``N = 20``: the default with a longer horizon (the stage weights stay
+  ``params.nmpc``'s: Table I's p/6, not p/N), what Cases 1-3 alone would choose;
 - ``default, no-fly zone``: the default with a 20 m no-fly zone on each route
   (:func:`no_fly_zone`: on the orbit 40 % into the route, away from the start), scored as
   above plus routes whose 50 Hz track entered it and the smallest clearance;
@@ -148,12 +150,18 @@ def run(quick: bool) -> dict[str, Any]:
 
     no_preview = dataclasses.replace(
         params, nmpc=dataclasses.replace(params.nmpc, climb_preview_s=0.0))
+
+    def horizon(n: int) -> Any:
+        return dataclasses.replace(params, nmpc=dataclasses.replace(params.nmpc, horizon=n))
+
     # (name, params, table k, guidance, a no-fly zone per route, NMPC keywords)
     variants: list[tuple[str, Any, float | None, str, bool, dict[str, Any]]] = [
         ("default", params, None, "nmpc", False, {}),
         ("no preview", no_preview, None, "nmpc", False, {}),
         ("k = 2, no preview", no_preview, 2.0, "nmpc", False, {}),
         ("LVFG", params, None, "lvfg", False, {}),
+        ("N = 12", horizon(12), None, "nmpc", False, {}),
+        ("N = 20", horizon(20), None, "nmpc", False, {}),
         ("default, no-fly zone", params, None, "nmpc", True, {}),
         ("no terminal turn, no-fly zone", params, None, "nmpc", True, {"terminal_turn": False}),
         ("no zone escape, no-fly zone", params, None, "nmpc", True, {"zone_escape": False}),
@@ -161,7 +169,7 @@ def run(quick: bool) -> dict[str, Any]:
          {"terminal_turn": False, "zone_escape": False}),
     ]
     if quick:
-        variants = [variants[0], variants[3], variants[4]]
+        variants = [v for v in variants if v[0] in ("default", "LVFG", "default, no-fly zone")]
     out: dict[str, Any] = {"table": [], "routes": len(routes), "seeds": list(seeds),
                            "table_file": str(table), "variants": {}}
     for name, p, k, g, nfz, kw in variants:
