@@ -121,6 +121,7 @@ class Companion:
         # know them. Inside/outside and the clearance logged are against the zones as given.
         self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
         self.guide_zones = self.no_fly.grown(params.companion.no_fly_margin_m)
+        self._loiter_clear: Orbit | None = None  # the last orbit whose circle clears them
         self._inside: str | None = None  # the zone the UAV is in, as last said
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
@@ -206,6 +207,8 @@ class Companion:
         if now_valid:
             self.last_orbit = Orbit(float(lk.centre_xy_m[0, 0]), float(lk.centre_xy_m[0, 1]),
                                     float(lk.height_m[0]), self.p.orbit.r_d_m)
+            if self._zone_clear(self.last_orbit):
+                self._loiter_clear = self.last_orbit
         elif self.last_orbit is not None:  # convoy outside the table: hold the last valid orbit
             self.ahead = None
             return fixed_lookup(self.last_orbit, n + 1), False
@@ -263,6 +266,8 @@ class Companion:
         if d.hand_back and adapter is not None and (self.hold_orbit or self.last_orbit):
             orbit = self.hold_orbit or self.last_orbit
             assert orbit is not None
+            # the autopilot circles it alone; with no clear orbit seen, the one there is
+            orbit = self._clear_loiter(orbit) or orbit
             try:
                 sent = adapter.hold(orbit, state, t0)
                 self.counters.hand_backs += 1
@@ -319,6 +324,26 @@ class Companion:
                 self.link.statustext(SEVERITY_WARNING, text)
             self._inside = inside
 
+    def _zone_clear(self, orbit: Orbit) -> bool:
+        """Whether the orbit's whole circle stays out of every zone grown by the margin."""
+        c = clearance_m(orbit.centre_x_m, orbit.centre_y_m, self.guide_zones)
+        return c is None or c >= orbit.radius_m
+
+    def _clear_loiter(self, orbit: Orbit) -> Orbit | None:
+        """The orbit an autopilot's own loiter may circle (ArduPlane's kept loiter point, a
+        hand-back): no NMPC keeps that circle out of the zones, so one crossing a zone (grown
+        by the margin) is replaced by the last clear orbit (None: none seen yet), counted
+        and logged (the first and every 20th)."""
+        if self._zone_clear(orbit):
+            return orbit
+        self.counters.loiter_zone_held += 1
+        if self.counters.loiter_zone_held % 20 == 1:
+            log.warning("loiter circle at (%.0f, %.0f) m crosses a no-fly zone: %s (%d so far)",
+                        orbit.centre_x_m, orbit.centre_y_m,
+                        "the last clear orbit is handed over instead" if self._loiter_clear
+                        else "no clear orbit seen yet", self.counters.loiter_zone_held)
+        return self._loiter_clear
+
     def _aim_loiter(self, adapter: Adapter, lookup: OrbitLookup) -> None:
         """ArduPlane: its own GUIDED loiter point follows the current orbit (stage 0, else the
         last valid one), so a dead companion leaves it circling there; the adapter's command
@@ -332,7 +357,7 @@ class Companion:
                 float(lookup.height_m[0]), self.p.orbit.r_d_m)
         else:
             orbit = self.last_orbit
-        adapter.aim_loiter(orbit)
+        adapter.aim_loiter(self._clear_loiter(orbit) if orbit is not None else None)
         counts = getattr(adapter, "loiter_counts", None)
         if isinstance(counts, dict):
             self.counters.guided_loiter = dict(counts)

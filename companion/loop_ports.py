@@ -65,6 +65,7 @@ class LoopCounters:
     hand_backs: int = 0
     releases: int = 0
     no_fly_inside: int = 0  # ticks with the UAV inside a no-fly zone
+    loiter_zone_held: int = 0  # ticks the ArduPlane loiter point stayed put: the orbit's crosses a zone
     guided_loiter: dict[str, int] = field(default_factory=dict)  # ArduPlane keep_loiter counts
     tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
 
@@ -73,7 +74,8 @@ class LoopCounters:
                "commands": self.commands, "refused": self.refused,
                "guidance_errors": self.guidance_errors, "lookup_errors": self.lookup_errors,
                "hand_backs": self.hand_backs,
-               "releases": self.releases, "no_fly_inside": self.no_fly_inside}
+               "releases": self.releases, "no_fly_inside": self.no_fly_inside,
+               "loiter_zone_held": self.loiter_zone_held}
         out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
         out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
         out.update({f"loiter_{k}": v for k, v in self.guided_loiter.items()})

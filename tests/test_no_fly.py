@@ -13,17 +13,19 @@ import numpy as np
 import pytest
 
 from companion.adapters import make_adapter
+from companion.adapters.base import hold_target
 from companion.clock import ManualClock
-from companion.datatypes import VehicleState
+from companion.datatypes import Orbit, VehicleState
 from companion.frames import GeoOrigin
 from companion.guidance import NoFlyZone
 from companion.loop import Companion
 from companion.lvfg import Lvfg
 from companion.no_fly import MAX_ZONES, NoFlyError, NoFlyZones, clearance_m, load_no_fly
+from companion.supervisor import State
 from sim.scenarios import scenario
 from tests._companion_peer import ORIGIN
 from tests.conftest import ROOT
-from tests.test_companion_loop import FakeBus, FakeLink, Orbits, feed, tick
+from tests.test_companion_loop import FakeBus, FakeLink, Orbits, feed, mav, tick
 
 ZONE = 'x_m = 10.0\ny_m = 20.0\nradius_m = 15.0\n'
 
@@ -186,3 +188,53 @@ def test_without_an_origin_only_map_frame_centres_are_placed(tmp_path):
     p = write(tmp_path, "[[zone]]\nlat_deg = 51.91\nlon_deg = 4.45\nradius_m = 5\n")
     with pytest.raises(NoFlyError, match="needs the map's WGS84 origin"):
         load_no_fly(p, None)
+
+
+def test_autopilot_loiters_are_kept_clear_of_the_zones(params, tmp_path):
+    """ArduPlane's kept GUIDED loiter point and the hand-back loiter are circled by the
+    autopilot alone (no NMPC keeps them out of a zone): an orbit whose circle crosses a zone
+    grown by the margin is never handed over; the last clear one is, or none at all."""
+    pad = params.companion.no_fly_margin_m
+    # the test orbits sit 30 m north of the convoy: with the convoy at x = 0 the circle
+    # (r_d = 45 m) about (0, 30) crosses this zone; at x = 300 it clears it
+    zones = NoFlyZones("z.toml", ("crane",), (NoFlyZone(30.0, 30.0, 10.0),))
+    assert clearance_m(0.0, 30.0, zones.grown(pad)) < params.orbit.r_d_m
+    assert clearance_m(300.0, 30.0, zones.grown(pad)) >= params.orbit.r_d_m
+    clock = ManualClock(100.0)
+    link = FakeLink(clock)
+    link.vs = VehicleState(stamp_s=100.0, x_m=-60.0, y_m=-60.0, z_m=80.0, chi_rad=0.0,
+                           gamma_rad=0.0, airspeed_m_s=20.0, mode="GUIDED", armed=True)
+    bus, log = FakeBus(), io.StringIO()
+    comp = Companion(params, uav_id="uav1", orbits=Orbits(), guidance=Recording(params),
+                     fallback=Lvfg(params), link=link,
+                     make_adapter=lambda kind: make_adapter(kind, link, params, ORIGIN),
+                     clock=clock, bus=bus, log_file=log, no_fly=zones)
+
+    def latlon(x: float) -> tuple[int, int]:
+        return hold_target(ORIGIN, Orbit(x, 30.0, 80.0, params.orbit.r_d_m))[:2]
+
+    def repositions() -> list[tuple[int, int]]:
+        return [(c[7], c[8]) for c in link.of("command_int", mav.MAV_CMD_DO_REPOSITION)]
+
+    for _ in range(4):  # no clear orbit seen yet: ArduPlane keeps the point it has
+        feed(bus, clock, x=0.0)
+        tick(comp, clock)
+    assert link.of("attitude") and repositions() == []
+    held = comp.counters.loiter_zone_held
+    assert held >= 4 and comp.counters.flat()["loiter_zone_held"] == held
+    feed(bus, clock, x=300.0)  # a clear orbit: handed over at once
+    tick(comp, clock)
+    assert repositions() == [latlon(300.0)]
+    link.calls.clear()
+    for _ in range(14):  # back over the zone for 7 s: the period re-sends the clear one only
+        feed(bus, clock, x=0.0)
+        tick(comp, clock)
+    assert repositions() and set(repositions()) == {latlon(300.0)}
+    assert comp.counters.loiter_zone_held > held
+    # the track goes stale over the zone: the hand-back loiter is the clear orbit, too
+    seen = []
+    link.calls.clear()
+    while clock.now() < 400.0 and State.HANDED_BACK not in seen:
+        seen.append(tick(comp, clock).state)
+    assert State.HANDED_BACK in seen
+    assert repositions() and repositions()[-1] == latlon(300.0)
