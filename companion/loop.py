@@ -325,9 +325,16 @@ class Companion:
             self._inside = inside
 
     def _zone_clear(self, orbit: Orbit) -> bool:
-        """Whether the orbit's whole circle stays out of every zone grown by the margin."""
+        """Whether the circle the autopilot would fly about the orbit alone (r_d, or
+        ArduPlane's loiter radius at the speed last sent where wider) stays out of every zone
+        grown by the margin."""
         c = clearance_m(orbit.centre_x_m, orbit.centre_y_m, self.guide_zones)
-        return c is None or c >= orbit.radius_m
+        if c is None:
+            return True
+        radius = orbit.radius_m
+        if isinstance(self.adapter, KeepsLoiter):
+            radius = max(radius, self.adapter.circle_radius_m(orbit))
+        return c >= radius
 
     def _clear_loiter(self, orbit: Orbit) -> Orbit | None:
         """The orbit an autopilot's own loiter may circle (ArduPlane's kept loiter point, a

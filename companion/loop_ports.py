@@ -65,7 +65,7 @@ class LoopCounters:
     hand_backs: int = 0
     releases: int = 0
     no_fly_inside: int = 0  # ticks with the UAV inside a no-fly zone
-    loiter_zone_held: int = 0  # ticks the ArduPlane loiter point stayed put: the orbit's crosses a zone
+    loiter_zone_held: int = 0  # autopilot loiters given the last clear orbit: the current crosses a zone
     guided_loiter: dict[str, int] = field(default_factory=dict)  # ArduPlane keep_loiter counts
     tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
 

@@ -238,3 +238,33 @@ def test_autopilot_loiters_are_kept_clear_of_the_zones(params, tmp_path):
         seen.append(tick(comp, clock).state)
     assert State.HANDED_BACK in seen
     assert repositions() and repositions()[-1] == latlon(300.0)
+
+
+def test_the_loiter_check_uses_the_wider_circle_arduplane_would_fly(params):
+    """At speed ArduPlane is handed a loiter wider than r_d (it keeps the speed it was last
+    sent and cannot turn tighter): a zone clear of the 45 m circle but not of that one holds
+    the point."""
+    pad = params.companion.no_fly_margin_m
+    clock = ManualClock(100.0)
+    link = FakeLink(clock)
+    link.vs = VehicleState(stamp_s=100.0, x_m=-60.0, y_m=-60.0, z_m=80.0, chi_rad=0.0,
+                           gamma_rad=0.0, airspeed_m_s=20.0, mode="GUIDED", armed=True)
+    fast = params.uav.v0_m_s + params.uav.v_max_m_s
+    ad = make_adapter("ardupilot", link, params, ORIGIN)
+    wide = ad.envelope.turn_radius_m(fast)
+    assert wide > params.orbit.r_d_m + 10.0
+    # the orbit about (0, 30) clears this zone by r_d + 5 m, not by the fast circle
+    zone = NoFlyZone(params.orbit.r_d_m + 5.0 + pad + 10.0, 30.0, 10.0)
+    comp = Companion(params, uav_id="uav1", orbits=Orbits(), guidance=Recording(params),
+                     fallback=Lvfg(params), link=link, make_adapter=lambda kind: ad,
+                     clock=clock, bus=FakeBus(), log_file=io.StringIO(),
+                     no_fly=NoFlyZones("z.toml", ("mast",), (zone,)))
+    feed(comp.bus, clock, x=0.0)
+    tick(comp, clock)
+    assert comp.counters.loiter_zone_held == 0  # at v0: 34 m, clear
+    assert link.of("command_int", mav.MAV_CMD_DO_REPOSITION)
+    ad._kept_airspeed_m_s = fast  # as after a tick that sent v0 + v_max
+    assert ad.circle_radius_m(Orbit(0.0, 30.0, 80.0, params.orbit.r_d_m)) == pytest.approx(wide)
+    feed(comp.bus, clock, x=0.0)
+    tick(comp, clock)
+    assert comp.counters.loiter_zone_held == 1

@@ -281,6 +281,10 @@ class ArduPlaneAdapter:
         """The orbit the next command keeps ArduPlane's loiter point on (None: none)."""
         self._loiter_orbit = orbit
 
+    def circle_radius_m(self, orbit: Orbit) -> float:
+        """The radius ArduPlane's own loiter of ``orbit`` gets, at the speed last sent."""
+        return self._hold_radius_m(orbit, None)
+
     def _hold_radius_m(self, orbit: Orbit, airspeed_m_s: float | None) -> float:
         if airspeed_m_s is None or not math.isfinite(airspeed_m_s):
             airspeed_m_s = self._kept_airspeed_m_s

@@ -90,6 +90,10 @@ class KeepsLoiter(Protocol):
 
     def aim_loiter(self, orbit: Orbit | None) -> None: ...
 
+    def circle_radius_m(self, orbit: Orbit) -> float:
+        """The radius the autopilot is told to circle ``orbit`` at (at the speed last sent)."""
+        ...
+
 
 MAX_POSITION_M = 1e6  # a position or altitude this far from the origin is never sent
 
