@@ -11,7 +11,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.adapters import ArduPlaneAdapter, CommandRefused, make_adapter
-from companion.adapters.ardupilot import loiter_radius_m
+from companion.adapters.ardupilot import LOITER_TURN_FACTOR, loiter_radius_m
 from companion.adapters.base import BankSlew, Envelope, quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import GuidanceCommand, Orbit, VehicleState
@@ -169,20 +169,21 @@ def test_hold_repositions_at_the_orbit_centre(params):
     (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     lat, lon, alt_mm = ORIGIN.enu_to_mavlink((150.0, -60.0, 90.0))
     assert (rep[7], rep[8]) == (lat, lon) and rep[9] == pytest.approx(alt_mm / 1000)
-    # r_d - 16 = 29 m would need a 54.5 deg bank at the 20 m/s it keeps: the 50 deg turn's radius
+    # r_d - 16 = 29 m would need a 54.5 deg bank at the 20 m/s it keeps: 1.2 x the 50 deg
+    # turn's radius (45 deg: bank left to correct with)
     turn_20 = 20.0 ** 2 / (9.80665 * math.tan(math.radians(params.envelope.bank_max_deg)))
     assert rep[4] == mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-    assert rep[5] == pytest.approx(turn_20) and turn_20 > 45.0 - 16.0
+    assert rep[5] == pytest.approx(LOITER_TURN_FACTOR * turn_20) and turn_20 > 45.0 - 16.0
     assert ad.stream(state(), 14.0) == []  # nothing more after handing back
     with pytest.raises(CommandRefused):
         ad.hold(Orbit(float("nan"), 0.0, 90.0, 45.0), state(), 12.0)
 
 
-@pytest.mark.parametrize(("speed", "radius"), [(14.0, 45.0 - 16.0), (20.0, 34.23), (24.0, 49.29),
-                                               (None, 34.23)])
+@pytest.mark.parametrize(("speed", "radius"), [(14.0, 45.0 - 16.0), (20.0, 1.2 * 34.23),
+                                               (24.0, 1.2 * 49.29), (None, 1.2 * 34.23)])
 def test_the_hold_radius_follows_the_speed_it_keeps(params, speed, radius):
     """ArduPlane keeps the last speed sent in its loiter (None: none sent since engaging, so
-    v0, 20 m/s); the radius is the orbit's less 16 m but never a tighter turn than 50 deg."""
+    v0, 20 m/s); the radius is the orbit's less 16 m but never below 1.2 x the 50 deg turn."""
     port = RecordingPort()
     ad = ArduPlaneAdapter(port, params, ORIGIN)
     if speed is not None:
@@ -192,7 +193,8 @@ def test_the_hold_radius_follows_the_speed_it_keeps(params, speed, radius):
     (rep,) = port.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     assert rep[5] == pytest.approx(radius, abs=0.01)
     assert loiter_radius_m(20.0, 10.0) == 20.0  # never below 20 m
-    assert loiter_radius_m(45.0, 12.0) == 29.0 and loiter_radius_m(45.0, 41.0) == 41.0
+    assert loiter_radius_m(45.0, 12.0) == 29.0
+    assert loiter_radius_m(45.0, 41.0) == pytest.approx(LOITER_TURN_FACTOR * 41.0)
     env = Envelope(params.envelope)  # 50 deg, 12-30 m/s
     assert env.turn_radius_m(24.0) == pytest.approx(576 / (9.80665 * math.tan(math.radians(50))))
     assert env.turn_radius_m(60.0) == env.turn_radius_m(30.0)  # the envelope's airspeeds

@@ -104,9 +104,9 @@ def test_a_faster_speed_re_sends_it_at_once_with_a_wider_radius(params):
         ad.command(GuidanceCommand(v, 0.0, 0.0, 0.0), state(), t)
         return [c[5] for c in port.of("command_int", REPO)]
 
-    assert radii(20.0, 10.0) == [pytest.approx(34.23, abs=0.01)]
+    assert radii(20.0, 10.0) == [pytest.approx(1.2 * 34.23, abs=0.01)]  # 1.2 x the 50 deg turn
     assert radii(20.2, 10.5) == []  # 0.7 m wider: not worth a message
-    assert radii(24.0, 11.0) == [pytest.approx(49.29, abs=0.01)]
+    assert radii(24.0, 11.0) == [pytest.approx(1.2 * 49.29, abs=0.01)]
     assert radii(18.0, 11.5) == []  # narrower: on the period
     assert radii(18.0, 16.0) == [pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(18.0)))]
     assert radii(50.0, 16.5) == [pytest.approx(loiter_radius_m(45.0, Envelope(params.envelope).turn_radius_m(30.0)))]  # clamped

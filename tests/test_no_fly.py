@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from companion.adapters import make_adapter
+from companion.adapters.ardupilot import loiter_radius_m
 from companion.adapters.base import hold_target
 from companion.clock import ManualClock
 from companion.datatypes import Orbit, VehicleState
@@ -251,7 +252,7 @@ def test_the_loiter_check_uses_the_wider_circle_arduplane_would_fly(params):
                            gamma_rad=0.0, airspeed_m_s=20.0, mode="GUIDED", armed=True)
     fast = params.uav.v0_m_s + params.uav.v_max_m_s
     ad = make_adapter("ardupilot", link, params, ORIGIN)
-    wide = ad.envelope.turn_radius_m(fast)
+    wide = loiter_radius_m(params.orbit.r_d_m, ad.envelope.turn_radius_m(fast))
     assert wide > params.orbit.r_d_m + 10.0
     # the orbit about (0, 30) clears this zone by r_d + 5 m, not by the fast circle
     zone = NoFlyZone(params.orbit.r_d_m + 5.0 + pad + 10.0, 30.0, 10.0)
@@ -261,7 +262,7 @@ def test_the_loiter_check_uses_the_wider_circle_arduplane_would_fly(params):
                      no_fly=NoFlyZones("z.toml", ("mast",), (zone,)))
     feed(comp.bus, clock, x=0.0)
     tick(comp, clock)
-    assert comp.counters.loiter_zone_held == 0  # at v0: 34 m, clear
+    assert comp.counters.loiter_zone_held == 0  # at v0: 41 m, clear
     assert link.of("command_int", mav.MAV_CMD_DO_REPOSITION)
     ad._kept_airspeed_m_s = fast  # as after a tick that sent v0 + v_max
     assert ad.circle_radius_m(Orbit(0.0, 30.0, 80.0, params.orbit.r_d_m)) == pytest.approx(wide)

@@ -83,6 +83,10 @@ REPOSITION_RADIUS_OVERSHOOT_M = 16.0
 REPOSITION_RADIUS_MIN_M = 20.0
 LOITER_ACK_TIMEOUT_S = 3.0  # a guided loiter point with no COMMAND_ACK this long: counted
 LOITER_RADIUS_GROW_M = 1.0  # the loiter point is re-sent at once when its radius must grow more
+# the loiter is never tighter than this x the tightest turn at the envelope's bank (1.2: 45 deg
+# at bank_max 50): at the limit itself JSBSim's ArduPlane flew 64 m for 55.8 m asked at 25.5 m/s,
+# 14 m off the point (a CI failure of tests/test_fault_mission_loiter.py, session 8)
+LOITER_TURN_FACTOR = 1.2
 
 
 def loiter_radius_m(orbit_radius_m: float, turn_radius_m: float) -> float:
@@ -90,8 +94,9 @@ def loiter_radius_m(orbit_radius_m: float, turn_radius_m: float) -> float:
     flew wide, but never below the tightest turn at the airspeed it keeps
     (``Envelope.turn_radius_m``): ArduPlane's L1 loiter (NAVL1_LIM_BANK 0, the default) takes
     any radius, saturates at ROLL_LIMIT_DEG and circles off the point (measured on the
-    emulator, docs/reliability.md)."""
-    return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, turn_radius_m,
+    emulator, docs/reliability.md). The turn is widened by ``LOITER_TURN_FACTOR``: an
+    aircraft asked for a circle at its bank limit has nothing left to correct with."""
+    return max(orbit_radius_m - REPOSITION_RADIUS_OVERSHOOT_M, LOITER_TURN_FACTOR * turn_radius_m,
                REPOSITION_RADIUS_MIN_M)
 
 
