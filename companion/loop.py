@@ -266,7 +266,7 @@ class Companion:
         if d.hand_back and adapter is not None and (self.hold_orbit or self.last_orbit):
             orbit = self.hold_orbit or self.last_orbit
             assert orbit is not None
-            # the autopilot circles it alone; with no clear orbit seen, the one there is
+            # the autopilot circles it alone: the last orbit clear of the zones (none yet: this one)
             orbit = self._clear_loiter(orbit) or orbit
             try:
                 sent = adapter.hold(orbit, state, t0)
