@@ -117,8 +117,9 @@ class Companion:
         self.accept_suboptimal = accept_suboptimal
         self.on_tick = on_tick
         # no-fly zones: the NMPC keeps its plan out of them, grown by no_fly_margin_m (it must
-        # be built with at least this many slots); LVFG (the approach, a fallback) does not
-        # know them. Inside/outside and the clearance logged are against the zones as given.
+        # be built with at least this many slots); LVFG (the approach, a fallback) gets the
+        # same grown zones and turns away from them. Inside/outside and the clearance logged
+        # are against the zones as given.
         self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
         self.guide_zones = self.no_fly.grown(params.companion.no_fly_margin_m)
         self._loiter_clear: Orbit | None = None  # the last orbit whose circle clears them

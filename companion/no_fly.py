@@ -170,10 +170,11 @@ def load_no_fly(path: str | Path, origin: GeoOrigin | None) -> NoFlyZones:
 
 
 def check_guidance(zones: NoFlyZones, guidance: str) -> None:
-    """Zones need the NMPC: LVFG does not avoid them (NoFlyError otherwise)."""
+    """Zones need the NMPC: LVFG only turns away from them, without look-ahead (it is the
+    approach and fallback law, not one to fly a mission round zones; NoFlyError otherwise)."""
     if zones.zones and guidance != "nmpc":
-        raise NoFlyError(f"{zones.path}: --guidance {guidance} does not avoid no-fly zones; "
-                         "fly them with --guidance nmpc")
+        raise NoFlyError(f"{zones.path}: --guidance {guidance} only turns away from no-fly zones "
+                         "(no look-ahead); fly them with --guidance nmpc")
 
 
 def clearance_m(x_m: float, y_m: float, zones: tuple[NoFlyZone, ...]) -> float | None:

@@ -62,13 +62,15 @@ def load_case_route(sc: Scenario) -> ConvoyRoute:
                        xy_m=np.column_stack([r.x_m, r.y_m]).astype(float), name=sc.route)
 
 
-def make_guidance(kind: str, params: Params, **nmpc_kw: Any) -> Guidance:
+def make_guidance(kind: str, params: Params, **kw: Any) -> Guidance:
+    """The law ``kind`` with its constructor keywords ``kw`` (e.g. the NMPC's
+    ``terminal_turn``, LVFG's ``avoid_zones``)."""
     if kind == "nmpc":
         from companion.nmpc import Nmpc
 
-        return Nmpc(params, max_no_fly=max(4, nmpc_kw.pop("max_no_fly", 4)), **nmpc_kw)
+        return Nmpc(params, max_no_fly=max(4, kw.pop("max_no_fly", 4)), **kw)
     if kind == "lvfg":
-        return Lvfg(params)
+        return Lvfg(params, **kw)
     raise ValueError(f"guidance must be one of {', '.join(GUIDANCES)}, got {kind!r}")
 
 

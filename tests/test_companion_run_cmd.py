@@ -154,7 +154,7 @@ def test_bad_no_fly_files_are_refused_before_the_link(table, tmp_path, capsys, m
     good = tmp_path / "good.toml"
     good.write_text("[[zone]]\nx_m = 1\ny_m = 2\nradius_m = 5\n")
     assert main(base(table, **{"--no-fly": str(good), "--guidance": "lvfg"})) == 2
-    assert "--guidance lvfg does not avoid no-fly zones" in capsys.readouterr().err
+    assert "--guidance lvfg only turns away from no-fly zones" in capsys.readouterr().err
     # the service's variable is the default (and the same refusal)
     monkeypatch.setenv("RELAY_NO_FLY", str(bad))
     assert main(base(table)) == 2

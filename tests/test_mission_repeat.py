@@ -167,7 +167,7 @@ def test_cli_refuses_no_fly_with_lvfg_and_a_bad_zone_file(tmp_path: Path,
     assert "radius_m must be in (0, 5000]" in capsys.readouterr().err
     assert mission_cmd.run(parser().parse_args(["case1", "--guidance", "lvfg", "--no-fly",
                                                 str(bad)])) == 2
-    assert "LVFG does not avoid no-fly zones" in capsys.readouterr().err
+    assert "LVFG only turns away from no-fly zones" in capsys.readouterr().err
 
 
 class Fleet:

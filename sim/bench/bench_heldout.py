@@ -18,7 +18,10 @@ truth). Variants:
   above plus routes whose 50 Hz track entered it and the smallest clearance;
 - ``no terminal turn, no-fly zone``: that without the NMPC's terminal safe turn (what it buys);
 - ``no zone escape, no-fly zone``: the default without the zone escape re-solve;
-- ``neither guard, no-fly zone``: without both (the layout of session 4).
+- ``neither guard, no-fly zone``: without both (the layout of session 4);
+- ``LVFG, no-fly zone``: LVFG (the approach and fallback law), which turns away from zones
+  (``companion.lvfg.zone_limited_course``), and ``LVFG ignoring zones, no-fly zone``: the
+  paper's law, which does not.
 
 Per variant: routes flown, mean orbit distance and height error over the routes, the
 out-of-communication samples summed over routes and UAVs, UAV-routes with more than 2,
@@ -167,6 +170,8 @@ def run(quick: bool) -> dict[str, Any]:
         ("no zone escape, no-fly zone", params, None, "nmpc", True, {"zone_escape": False}),
         ("neither guard, no-fly zone", params, None, "nmpc", True,
          {"terminal_turn": False, "zone_escape": False}),
+        ("LVFG, no-fly zone", params, None, "lvfg", True, {}),
+        ("LVFG ignoring zones, no-fly zone", params, None, "lvfg", True, {"avoid_zones": False}),
     ]
     if quick:
         variants = [v for v in variants if v[0] in ("default", "LVFG", "default, no-fly zone")]

@@ -234,7 +234,8 @@ def plan(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]] | 
     laws = ("lvfg", "nmpc") if args.guidance in (None, "both") else (args.guidance,)
     if getattr(args, "no_fly", None) and (args.guidance in ("lvfg", "both")
                                           or (args.case == "all" and args.guidance is None)):
-        raise ValueError("--no-fly needs --guidance nmpc: LVFG does not avoid no-fly zones")
+        raise ValueError("--no-fly needs --guidance nmpc: LVFG only turns away from no-fly zones "
+                         "(no look-ahead)")
     if args.case == "all":
         return CASES, laws
     if args.guidance != "both" and args.repeat == 1:
