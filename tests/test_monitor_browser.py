@@ -107,7 +107,7 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         stat = m.StatusMsg("u1", 1, 10.0, "engaged", autopilot="ardupilot", mode="GUIDED",
                            position_m=(250.0, 150.0, 70.0), course_rad=0.5,
                            orbit=(280.0, 180.0, 70.0, 45.0), in_area=True, leaves_area_in_horizon=False,
-                           solve_ms=42.0, counters={"solver_fail": 1})
+                           solve_ms=42.0, counters={"solver_fail": 1, "loiter_zone_held": 3})
         _put_until(uav_s, m.key_status(mission, "u1"), m.encode_status(stat), page,
                    "document.querySelector('#uav-u1 .state') && "
                    "document.querySelector('#uav-u1 .state').innerText === 'engaged'")
@@ -118,6 +118,7 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         assert page.inner_text("#uav-u1 .in_area") == ("yes" if los else "no companion: yes")
         assert page.inner_text("#uav-u1 .leaves") == "no (companion)"  # no plan: no LOS verdict
         assert "solver_fail=1" in page.inner_text("#uavs")
+        assert "notices: loiter_zone_held=3" in page.inner_text("#uavs")
         # u1 reports a position inside the no-fly zone drawn on the map: flagged in its row
         assert "IN NO-FLY depot" in page.inner_text("#uav-u1")
         assert page.evaluate("window.monitorDebug.zonesDrawn") == 1

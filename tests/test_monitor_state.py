@@ -61,7 +61,7 @@ def test_status_trail_plan_staleness_and_failures():
         st.on_status(KEY.format("u1"), status("u1", i + 1, position_m=(i * 10.0, 0.0, 60.0),
                                               solve_ms=40.0 + i, in_area=True,
                                               counters={"solver_fail": 2, "ticks": 9, "overruns": 0,
-                                                        "no_fly_inside": 3}))
+                                                        "no_fly_inside": 3, "loiter_zone_held": 4}))
         clock.advance(0.5)
     plan = m.PlanMsg("u1", 1, 1.0, tuple(m.PlanPoint(1.0 + k, k, 0.0, 60.0) for k in range(6)))
     st.on_plan("convoy-relay/t/uav/u1/plan", m.encode_plan(plan))
@@ -74,6 +74,8 @@ def test_status_trail_plan_staleness_and_failures():
     assert len(u["plan"]) == 6 and not u["stale"] and not u["plan_stale"]
     # failure-like counters only, non-zero only (ticks inside a no-fly zone among them)
     assert u["failures"] == {"solver_fail": 2, "no_fly_inside": 3}
+    # not a failure, but the autopilot's own loiter is held back from a zone: a notice
+    assert u["notices"] == {"loiter_zone_held": 4}
     assert u["status_age_s"] == pytest.approx(0.5) and s["gcs"]["alive"] is True
     clock.advance(5.0)
     st.on_liveliness("convoy-relay/t/alive/uav/u1", False)

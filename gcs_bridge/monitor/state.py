@@ -28,6 +28,9 @@ LinkFn = Callable[[tuple[float, float, float], tuple[float, float, float]], bool
 
 TRAIL_MAX = 240
 FAILURE_WORDS = ("fail", "overrun", "error", "bad", "timeout", "lost", "drop", "no_fly")
+# counters that are not failures but change what the UAV would do alone (docs/operator.md):
+# loiter_zone_held, the autopilot's loiter held at the last orbit clear of the no-fly zones
+NOTICE_WORDS = ("held",)
 
 
 @dataclass(slots=True)
@@ -255,6 +258,8 @@ class MonitorState:
                 page = self._age(u.plan_rx_s, now)
                 failures = {k: v for k, v in (s.counters.items() if s else ())
                             if v and any(w in k.lower() for w in FAILURE_WORDS)}
+                notices = {k: v for k, v in (s.counters.items() if s else ())
+                           if v and k not in failures and any(w in k.lower() for w in NOTICE_WORDS)}
                 los_in, los_leaves = self._los_check(u, now)
                 pos = s.position_m if s and s.position_m else None
                 uavs.append({
@@ -272,6 +277,7 @@ class MonitorState:
                     "solve_ms": s.solve_ms if s else None,
                     "counters": dict(s.counters) if s else {},
                     "failures": failures,
+                    "notices": notices,
                     "trail": [list(p) for p in u.trail],
                     "plan": [[p.x_m, p.y_m, p.z_m] for p in u.plan.points] if u.plan else [],
                     "status_age_s": sage, "plan_age_s": page,

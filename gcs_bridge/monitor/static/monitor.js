@@ -251,9 +251,11 @@
       const d = document.createElement("tr");
       d.className = "detail" + (u.stale ? " stale" : "");
       const fails = Object.entries(u.failures).map(([k, v]) => esc(k) + "=" + v).join(", ");
+      const notes = Object.entries(u.notices || {}).map(([k, v]) => esc(k) + "=" + v).join(", ");
       d.innerHTML = '<td colspan="6">' + esc(u.autopilot) + " " + esc(u.mode) +
         (u.reason ? " &middot; " + esc(u.reason) : "") +
-        ' &middot; failures: <span class="' + (fails ? "no" : "yes") + '">' + (fails || "none") + "</span></td>";
+        ' &middot; failures: <span class="' + (fails ? "no" : "yes") + '">' + (fails || "none") + "</span>" +
+        (notes ? ' &middot; notices: <span class="notice">' + notes + "</span>" : "") + "</td>";
       tb.appendChild(d);
     }
     document.getElementById("uavnotes").textContent = s.uavs.length ? "" : "no companion has reported yet";
