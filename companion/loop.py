@@ -50,7 +50,8 @@ from companion.loop_ports import (
     in_orbit_tube,
     json_safe,
 )
-from companion.no_fly import NoFlyZones, clearance_m
+from companion.no_fly import MAX_ZONES, NoFlyZones, clearance_m
+from companion.no_fly_live import LiveZones, Offer
 from companion.params import Params
 from companion.supervisor import STATUS_STATE, Decision, Observation, State, Supervisor
 
@@ -93,6 +94,7 @@ class Companion:
         approach_m: float | None = None,
         accept_suboptimal: bool = True,
         no_fly: NoFlyZones | None = None,
+        gcs_no_fly: bool = False,
     ) -> None:
         self.p = params
         self.uav_id = uav_id
@@ -122,11 +124,15 @@ class Companion:
         # are against the zones as given.
         self.no_fly = no_fly if no_fly is not None else NoFlyZones("", (), ())
         self.guide_zones = self.no_fly.grown(params.companion.no_fly_margin_m)
+        # --gcs-no-fly: the GCS's zone sets on top of the file, as many as the guidance's slots
+        self.live_zones = LiveZones(self.no_fly, getattr(guidance, "zone_slots", MAX_ZONES)) \
+            if gcs_no_fly else None
         self._loiter_clear: Orbit | None = None  # the last orbit whose circle clears them
         self._inside: str | None = None  # the zone the UAV is in, as last said
         self.track = ConvoyTrack()
         self.supervisor = Supervisor(params.companion)
         self.counters = LoopCounters()
+        self.counters.zones_flown = len(self.no_fly.zones)
         self.adapter: Adapter | None = None
         self.last_orbit: Orbit | None = None  # the last valid orbit at the convoy's cell
         self.hold_orbit: Orbit | None = None  # the orbit held while the track is stale
@@ -155,6 +161,36 @@ class Companion:
             except TrackRejected as exc:
                 c = self.counters.track_rejected
                 c[exc.kind] = c.get(exc.kind, 0) + 1
+
+    def _ingest_zones(self) -> None:
+        """A newer GCS zone set (--gcs-no-fly): flown from this tick, or refused whole when
+        it needs more zone slots than the NMPC has; either said once (log and STATUSTEXT)."""
+        if self.live_zones is None or self.bus is None:
+            return
+        rec = self.bus.no_fly_set()
+        if rec is None:
+            return
+        live, msg = self.live_zones, rec.msg
+        verdict = live.offer(msg)
+        if verdict is Offer.SAME:
+            return
+        if verdict is Offer.TOO_MANY:
+            self.counters.zones_gcs_bad = live.refused
+            text = (f"relay {self.uav_id}: GCS no-fly set {msg.seq} refused: "
+                    f"{len(live.board.zones) + len(msg.zones.zones)} zones, {live.slots} slots")
+            sev = SEVERITY_WARNING
+        else:
+            self.no_fly = live.zones
+            self.guide_zones = self.no_fly.grown(self.p.companion.no_fly_margin_m)
+            if self._loiter_clear is not None and not self._zone_clear(self._loiter_clear):
+                self._loiter_clear = None  # cleared the old zones, not the new ones
+            self.counters.zones_gcs_seq = live.gcs_seq
+            text = f"relay {self.uav_id}: no-fly zones now GCS set {msg.seq}: {self.no_fly.describe()}"
+            sev = SEVERITY_INFO
+        self.counters.zones_flown = len(self.no_fly.zones)
+        (log.warning if sev == SEVERITY_WARNING else log.info)("%s", text)
+        if not self.link.silent():
+            self.link.statustext(sev, text[:200])
 
     def _pair(self, now_mission: float) -> PairPlan | None:
         if self.bus is None:
@@ -226,6 +262,7 @@ class Companion:
         if self._t_first is None:
             self._t_first = t0
         self._ingest_tracks()
+        self._ingest_zones()
         now_m = t0 + self.offset
         link_ok = not self.link.silent()
         state = self.link.state() if link_ok else None

@@ -44,6 +44,8 @@ class Bus(Protocol):
 
     def pair_plan(self) -> Any: ...
 
+    def no_fly_set(self) -> Any: ...
+
     def publish_plan(self, msg: m.PlanMsg) -> bool: ...
 
     def publish_status(self, msg: m.StatusMsg) -> bool: ...
@@ -66,6 +68,9 @@ class LoopCounters:
     releases: int = 0
     no_fly_inside: int = 0  # ticks with the UAV inside a no-fly zone
     loiter_zone_held: int = 0  # autopilot loiters given the last clear orbit: the current crosses a zone
+    zones_flown: int = 0  # no-fly zones in force (the file's, plus the GCS set's)
+    zones_gcs_seq: int = 0  # the GCS zone set in force (0: none)
+    zones_gcs_bad: int = 0  # newer GCS zone sets refused (more zones than NMPC slots)
     guided_loiter: dict[str, int] = field(default_factory=dict)  # ArduPlane keep_loiter counts
     tick_cost_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
 
@@ -75,7 +80,8 @@ class LoopCounters:
                "guidance_errors": self.guidance_errors, "lookup_errors": self.lookup_errors,
                "hand_backs": self.hand_backs,
                "releases": self.releases, "no_fly_inside": self.no_fly_inside,
-               "loiter_zone_held": self.loiter_zone_held}
+               "loiter_zone_held": self.loiter_zone_held, "zones_flown": self.zones_flown,
+               "zones_gcs_seq": self.zones_gcs_seq, "zones_gcs_bad": self.zones_gcs_bad}
         out.update({f"track_{k}": v for k, v in self.track_rejected.items()})
         out.update({f"guidance_{k}": v for k, v in self.guidance_status.items()})
         out.update({f"loiter_{k}": v for k, v in self.guided_loiter.items()})

@@ -16,6 +16,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from companion.no_fly import NoFlyError, NoFlyZones, parse_no_fly
+
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_POINTS = 2000
 MIN_POINT_DT_S = 1e-6  # successive point times at least this far apart
@@ -25,6 +27,7 @@ TRACK_SCHEMA = "convoy-relay/convoy-track"
 PLAN_SCHEMA = "convoy-relay/uav-plan"
 STATUS_SCHEMA = "convoy-relay/uav-status"
 SIM_CLOCK_SCHEMA = "convoy-relay/sim-clock"
+NO_FLY_SCHEMA = "convoy-relay/no-fly"
 SCHEMA_VERSION = 1
 
 
@@ -70,6 +73,11 @@ def key_sim_clock(mission: str) -> str:
 
 def key_alive_gcs(mission: str) -> str:
     return f"{PREFIX}/{_chunk(mission, 'mission')}/alive/gcs"
+
+
+def key_no_fly(mission: str) -> str:
+    """The GCS's no-fly zone set (``relay-gcs no-fly``; payload: encode_no_fly)."""
+    return f"{PREFIX}/{_chunk(mission, 'mission')}/gcs/no_fly"
 
 
 # --- payload types -------------------------------------------------------------------------
@@ -128,6 +136,20 @@ class StatusMsg:
     leaves_area_in_horizon: bool | None = None
     solve_ms: float | None = None
     counters: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class NoFlyMsg:
+    """The GCS's whole set of no-fly zones, in the map frame (an empty set lifts them all).
+
+    ``stamp_s`` is the Unix time the set was made and ``seq`` counts the sets of one
+    publisher: a receiver keeps the set with the largest (stamp_s, seq), so a repeated or
+    late set changes nothing and a restarted publisher's first set wins.
+    """
+
+    seq: int
+    stamp_s: float
+    zones: NoFlyZones
 
 
 # --- validation helpers --------------------------------------------------------------------
@@ -352,6 +374,42 @@ def decode_status(payload: bytes | bytearray | memoryview | str) -> StatusMsg:
         solve_ms=_num(obj, "solve_ms", optional=True),
         counters=dict(counters),
     )
+
+
+# --- no-fly zones (GCS -> companions, monitor) -------------------------------------------
+def encode_no_fly(msg: NoFlyMsg) -> bytes:
+    return _dump(
+        {
+            "schema": NO_FLY_SCHEMA,
+            "version": SCHEMA_VERSION,
+            "seq": msg.seq,
+            "stamp_s": msg.stamp_s,
+            "zones": [{"name": n, "x_m": z.centre_x_m, "y_m": z.centre_y_m, "radius_m": z.radius_m}
+                      for n, z in zip(msg.zones.names, msg.zones.zones, strict=True)],
+        }
+    )
+
+
+def decode_no_fly(payload: bytes | bytearray | memoryview | str) -> NoFlyMsg:
+    """A zone set, validated exactly as a board's zone file (companion.no_fly: radius,
+    distance from the map origin, count, unique names, no unknown keys), map frame only."""
+    obj = _load(payload, NO_FLY_SCHEMA)
+    unknown = sorted(set(obj) - {"schema", "version", "seq", "stamp_s", "zones"})
+    if unknown:
+        raise PayloadError("field", f"unknown key(s) {', '.join(unknown)}")
+    seq = _int(obj, "seq")
+    stamp = float(_num(obj, "stamp_s") or 0.0)
+    raw = obj.get("zones")
+    if not isinstance(raw, list):
+        raise PayloadError("field", "'zones' must be a list of zones")
+    for i, z in enumerate(raw):
+        if isinstance(z, dict) and ("lat_deg" in z or "lon_deg" in z):
+            raise PayloadError("zone", f"zone {i + 1}: the GCS sends map-frame x_m/y_m centres only")
+    try:
+        zones = parse_no_fly({"zone": raw}, None, f"GCS zone set {seq}")
+    except NoFlyError as exc:
+        raise PayloadError("zone", str(exc)) from None
+    return NoFlyMsg(seq=seq, stamp_s=stamp, zones=zones)
 
 
 # --- simulator clock (SITL only) -----------------------------------------------------------

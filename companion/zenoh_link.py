@@ -41,6 +41,7 @@ class ZenohLink(DropCounters):
         uav_id: str,
         pair_id: str | None,
         now: Callable[[], float],
+        gcs_no_fly: bool = False,
     ) -> None:
         if pair_id is not None and pair_id == uav_id:
             raise ValueError(f"pair id {pair_id!r} is this UAV's own id")
@@ -55,9 +56,12 @@ class ZenohLink(DropCounters):
         self.key_pair_plan = m.key_plan(mission, pair_id) if pair_id else None
         self.key_alive = m.key_alive_uav(mission, uav_id)
         self.key_pair_alive = m.key_alive_uav(mission, pair_id) if pair_id else None
+        # the GCS's no-fly zone sets (relay-gcs no-fly), only with --gcs-no-fly
+        self.key_no_fly = m.key_no_fly(mission) if gcs_no_fly else None
         self._lock = threading.Lock()
         self._tracks: list[Received] = []
         self._pair_plan: Received | None = None
+        self._no_fly: Received | None = None
         self.pair_alive = False
         self.gcs_alive = False
         self._init_drops("Zenoh", log)
@@ -79,6 +83,8 @@ class ZenohLink(DropCounters):
         self._decls.append(s.declare_subscriber(self.key_track, self._on_track))
         if self.key_pair_plan:
             self._decls.append(s.declare_subscriber(self.key_pair_plan, self._on_pair_plan))
+        if self.key_no_fly:
+            self._decls.append(s.declare_subscriber(self.key_no_fly, self._on_no_fly))
         self._pub_plan = s.declare_publisher(self.key_own_plan)
         self._pub_status = s.declare_publisher(self.key_status)
         self._decls += [self._pub_plan, self._pub_status]
@@ -143,6 +149,20 @@ class ZenohLink(DropCounters):
         if stale:
             self.count("plan_old", quiet=True)
 
+    def _on_no_fly(self, sample: Any) -> None:
+        try:
+            msg = m.decode_no_fly(self._payload(sample))
+        except m.PayloadError as exc:
+            self.count(f"no_fly_{exc.kind}", str(exc))
+            return
+        except Exception as exc:
+            self.count("no_fly_error", f"{exc.__class__.__name__}: {exc}")
+            return
+        with self._lock:
+            old = self._no_fly
+            if old is None or (msg.stamp_s, msg.seq) > (old.msg.stamp_s, old.msg.seq):
+                self._no_fly = Received(msg, self._now())
+
     def _on_pair_alive(self, sample: Any) -> None:
         self.pair_alive = sample.kind == zenoh.SampleKind.PUT
 
@@ -159,6 +179,11 @@ class ZenohLink(DropCounters):
     def pair_plan(self) -> Received | None:
         with self._lock:
             return self._pair_plan
+
+    def no_fly_set(self) -> Received | None:
+        """The newest GCS zone set received (None without one, or without --gcs-no-fly)."""
+        with self._lock:
+            return self._no_fly
 
     def publish_plan(self, msg: m.PlanMsg) -> bool:
         try:

@@ -63,6 +63,7 @@ class FakeBus:
     plan: Received | None = None
     plans: list = field(default_factory=list)
     statuses: list = field(default_factory=list)
+    zones: Received | None = None  # the GCS zone set (--gcs-no-fly)
 
     def take_tracks(self):
         out, self.tracks = self.tracks, []
@@ -70,6 +71,9 @@ class FakeBus:
 
     def pair_plan(self):
         return self.plan
+
+    def no_fly_set(self):
+        return self.zones
 
     def publish_plan(self, msg):
         self.plans.append(m.decode_plan(m.encode_plan(msg)))

@@ -70,6 +70,9 @@ class FuzzBus:
     def pair_plan(self) -> Received | None:
         return self.plan
 
+    def no_fly_set(self) -> Received | None:
+        return None
+
     def publish_plan(self, msg: m.PlanMsg) -> bool:
         return self.real.publish_plan(msg)
 

@@ -60,6 +60,9 @@ class _Bus:
     def pair_plan(self) -> Any:
         return None
 
+    def no_fly_set(self) -> Any:
+        return None
+
     def publish_plan(self, msg: Any) -> bool:
         return True
 

@@ -95,6 +95,9 @@ class _Bus:
     def pair_plan(self) -> Any:
         return None
 
+    def no_fly_set(self) -> Any:
+        return None
+
     def publish_plan(self, msg: m.PlanMsg) -> bool:
         m.encode_plan(msg)
         self.published += 1
