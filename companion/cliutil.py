@@ -39,3 +39,17 @@ def dispatch(
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def env_flag(name: str, value: str | bool) -> bool:
+    """An on/off setting that may come from the environment variable ``name``: 1/yes/true/on
+    (any case) is on; empty, 0/no/false/off off; anything else a ValueError naming it (not
+    guessed)."""
+    if isinstance(value, bool):
+        return value
+    v = value.strip().lower()
+    if v in ("", "0", "no", "false", "off"):
+        return False
+    if v in ("1", "yes", "true", "on"):
+        return True
+    raise ValueError(f"${name}={value!r} is not 1/yes/true/on or 0/no/false/off")

@@ -178,9 +178,9 @@ def check_no_fly(path: str | Path | None, table: Any | None) -> tuple[Check, Any
 
 def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
                  timer: Callable[[], float] = time.perf_counter,
-                 no_fly: tuple[Any, ...] = ()) -> Check:
-    """Build the NMPC as the service does (one slot per zone) and run ``ticks`` closed-loop
-    ticks on a sample, with the zones."""
+                 no_fly: tuple[Any, ...] = (), slots: int | None = None) -> Check:
+    """Build the NMPC as the service does (one slot per zone, or ``slots``: MAX_ZONES with
+    --gcs-no-fly) and run ``ticks`` closed-loop ticks on a sample, with the zones."""
     if params is None:
         return Check("solver", SKIP, "needs valid params")
     from companion.guidance import GuidanceInput, GuidanceStatus
@@ -189,7 +189,8 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
 
     t0 = timer()
     try:
-        nmpc = Nmpc(params, max_no_fly=len(no_fly))  # as relay-companion run builds it
+        n_slots = len(no_fly) if slots is None else max(slots, len(no_fly))
+        nmpc = Nmpc(params, max_no_fly=n_slots)  # as relay-companion run builds it
     except Exception as exc:  # a solver that cannot be built is a clear FAIL, not a crash
         return _fail("solver", f"the NMPC could not be built: {type(exc).__name__}: {exc}")
     build_s = timer() - t0
@@ -225,8 +226,8 @@ def check_solver(params: Params | None, table: Any | None, ticks: int = 20,
     good = statuses.get(GuidanceStatus.OK.value, 0) + statuses.get(GuidanceStatus.SUBOPTIMAL.value, 0)
     data = {"build_s": build_s, "median_tick_s": med, "worst_tick_s": worst, "budget_s": budget,
             "margin_s": margin, "statuses": statuses, "backend": nmpc.backend}
-    slots = f", {len(no_fly)} zone slot(s)" if no_fly else ""
-    detail = (f"{nmpc.solver_name} ({nmpc.backend}{slots}) built in {build_s:.1f} s; {ticks} ticks: "
+    slot_txt = f", {n_slots} zone slot(s)" if n_slots else ""
+    detail = (f"{nmpc.solver_name} ({nmpc.backend}{slot_txt}) built in {build_s:.1f} s; {ticks} ticks: "
               f"median {med * 1e3:.1f} ms, worst {worst * 1e3:.1f} ms of the {budget * 1e3:.0f} ms "
               f"budget: margin {margin * 1e3:.0f} ms ({100 * margin / budget:.0f}%)")
     problems = []

@@ -11,6 +11,7 @@ import threading
 import pytest
 
 from companion.cli import main
+from companion.no_fly import MAX_ZONES
 from tests._companion_peer import ORIGIN, ScriptedAutopilot, free_udp_port, make_table
 
 
@@ -25,7 +26,9 @@ def base(table, **over):
     args.update(over)
     out = ["run"]
     for k, v in args.items():
-        if v is not None:
+        if v is True:  # a flag
+            out.append(k)
+        elif v is not None:
             out += [k, v]
     return out
 
@@ -161,6 +164,17 @@ def test_bad_no_fly_files_are_refused_before_the_link(table, tmp_path, capsys, m
     assert "radius_m must be in" in capsys.readouterr().err
 
 
+def test_gcs_no_fly_needs_the_nmpc_and_a_clear_setting(table, capsys, monkeypatch):
+    assert main(base(table, **{"--gcs-no-fly": True, "--guidance": "lvfg"})) == 2
+    assert "--gcs-no-fly needs --guidance nmpc" in capsys.readouterr().err
+    monkeypatch.setenv("RELAY_GCS_NO_FLY", "perhaps")
+    assert main(base(table)) == 2
+    assert "$RELAY_GCS_NO_FLY='perhaps' is not 1/yes/true/on" in capsys.readouterr().err
+    monkeypatch.setenv("RELAY_GCS_NO_FLY", "yes")  # the service's variable turns it on
+    assert main(base(table, **{"--guidance": "lvfg"})) == 2
+    assert "--gcs-no-fly needs --guidance nmpc" in capsys.readouterr().err
+
+
 def test_runs_with_no_fly_zones_built_into_the_nmpc(table, tmp_path):
     """A real process with --no-fly: the NMPC is built with the zone slots and says the zones."""
     zones = tmp_path / "z.toml"
@@ -170,3 +184,11 @@ def test_runs_with_no_fly_zones_built_into_the_nmpc(table, tmp_path):
                                               "--no-fly": str(zones)}, connect_s=60.0)
     assert rc == 0, err
     assert "(2 NMPC zone slots): depot: (500, 500) m, r 40 m; zone 2:" in err
+
+
+def test_runs_with_gcs_no_fly_built_for_every_zone_a_set_may_bring(table, tmp_path):
+    """--gcs-no-fly: the NMPC gets MAX_ZONES slots whatever the file has."""
+    rc, err, _ = run_against_scripted(table, {"--max-ticks": "2", "--wait-autopilot": "60",
+                                              "--gcs-no-fly": True}, connect_s=60.0)
+    assert rc == 0, err
+    assert f"no-fly zones from no file ({MAX_ZONES} NMPC zone slots): none; and the GCS's sets" in err

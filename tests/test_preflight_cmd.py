@@ -255,6 +255,16 @@ def test_no_fly_zones_are_checked_and_built_into_the_solver(capsys, tmp_path, go
         assert rc == 0 and v == ALL_PASS, out
         assert "1 zone(s) from" in out and "depot: (40, 0) m, r 15 m" in out
         assert "1 zone slot(s)) built in" in out  # the solver is timed as run builds it
+        # with --gcs-no-fly, as run builds it then: every slot a GCS set may fill
+        rc, v, out = preflight(capsys, table=good_table, mavlink=ap.url, connect=zenoh_peer,
+                               extra=("--no-fly", str(zones), "--gcs-no-fly"))
+        assert rc == 0 and v == ALL_PASS, out
+        assert "8 zone slot(s)) built in" in out
+        monkeypatch.setenv("RELAY_GCS_NO_FLY", "maybe")
+        assert main(["preflight", "--params", str(DEFAULT_PARAMS), "--table", str(good_table),
+                     "--mavlink", ap.url]) == 2
+        assert "$RELAY_GCS_NO_FLY='maybe' is not" in capsys.readouterr().err
+        monkeypatch.delenv("RELAY_GCS_NO_FLY")
         bad = tmp_path / "bad.toml"
         bad.write_text('[[zone]]\nx_m = 40\nradius_m = 15\n')
         monkeypatch.setenv("RELAY_NO_FLY", str(bad))  # the service's variable is the default

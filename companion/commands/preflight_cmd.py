@@ -16,6 +16,8 @@ import json
 import os
 import sys
 
+from companion.cliutil import env_flag
+from companion.no_fly import MAX_ZONES
 from companion.preflight import (
     WARN,
     Check,
@@ -47,6 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --signing-key: still accept unsigned replies")
     p.add_argument("--no-fly", default=env("RELAY_NO_FLY") or None, metavar="FILE",
                    help="no-fly zone file, as relay-companion run --no-fly ($RELAY_NO_FLY)")
+    p.add_argument("--gcs-no-fly", action="store_const", const="1",
+                   default=env("RELAY_GCS_NO_FLY") or "",
+                   help="as relay-companion run --gcs-no-fly: time the NMPC with every zone slot "
+                        "a GCS set may fill ($RELAY_GCS_NO_FLY=1)")
     p.add_argument("--mavlink-timeout-s", type=float, default=10.0, help="wait this long for the autopilot")
     p.add_argument("--zenoh-timeout-s", type=float, default=5.0, help="wait this long for a Zenoh peer")
     p.add_argument("--solver-ticks", type=int, default=20, help="sample ticks to time (default 20)")
@@ -74,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
         print("relay-companion preflight: --signing-allow-unsigned needs --signing-key FILE",
               file=sys.stderr)
         return 2
+    try:
+        gcs = env_flag("RELAY_GCS_NO_FLY", args.gcs_no_fly)
+    except ValueError as exc:
+        print(f"relay-companion preflight: {exc}", file=sys.stderr)
+        return 2
     if args.solver_ticks < 1:
         print("relay-companion preflight: --solver-ticks must be >= 1", file=sys.stderr)
         return 2
@@ -97,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
         emit(c)
         grown = (zones.grown(params.companion.no_fly_margin_m)
                  if zones is not None and params is not None else ())
-        emit(check_solver(params, table, ticks=args.solver_ticks, no_fly=grown))
+        emit(check_solver(params, table, ticks=args.solver_ticks, no_fly=grown,
+                          slots=MAX_ZONES if gcs else None))
     finally:
         if table is not None:
             table.close()

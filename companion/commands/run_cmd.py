@@ -25,13 +25,14 @@ from companion import messages as m
 from companion.adapters import make_adapter
 from companion.adapters.ardupilot import CLIMBS, TURNS
 from companion.adapters.px4 import METHODS
+from companion.cliutil import env_flag
 from companion.clock import Clock, ExternalClock, MonotonicClock
 from companion.frames import GeoOrigin, origin_of_table_meta
 from companion.guidance import Guidance
 from companion.loop import Companion
 from companion.lvfg import Lvfg
 from companion.mavlink_link import LinkConfigError, MavlinkLink, parse_connection
-from companion.no_fly import NoFlyError, NoFlyZones, check_guidance, load_no_fly
+from companion.no_fly import MAX_ZONES, NoFlyError, NoFlyZones, check_guidance, load_no_fly
 from companion.orbit_table import OrbitTable, TableError
 from companion.params import ParamsError, default_params_path, load_params
 from companion.signing import SigningError, load_signing
@@ -96,6 +97,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-fly", default=os.environ.get("RELAY_NO_FLY") or None, metavar="FILE",
                    help="no-fly zones (TOML, [[zone]] tables; docs/deployment.md) the NMPC keeps "
                         "its plan out of ($RELAY_NO_FLY)")
+    p.add_argument("--gcs-no-fly", action="store_const", const="1",
+                   default=os.environ.get("RELAY_GCS_NO_FLY", ""),
+                   help="also fly the no-fly zone sets the GCS publishes (relay-gcs no-fly), on "
+                        f"top of --no-fly; the NMPC is then built with {MAX_ZONES} zone slots "
+                        "($RELAY_GCS_NO_FLY=1)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="stop after S seconds on the loop's clock (0: run until signalled)")
     p.add_argument("--max-ticks", type=int, default=0, help="stop after N ticks (0: no limit)")
@@ -127,6 +133,10 @@ def _origin(text: str | None, table: OrbitTable) -> GeoOrigin:
 
 def _check(args: argparse.Namespace) -> dict[str, Any]:
     """Everything validated, nothing opened but the table (read-only)."""
+    try:
+        args.gcs_no_fly = env_flag("RELAY_GCS_NO_FLY", args.gcs_no_fly)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     try:
         params = load_params(args.params or default_params_path())
     except ParamsError as exc:
@@ -181,7 +191,16 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
             "signing": signing, "no_fly": zones}
 
 
+def zone_slots(args: argparse.Namespace, zones: NoFlyZones) -> int:
+    """The NMPC's zone slots: exactly the file's zones (each costs solve time,
+    docs/benchmarks.md), or MAX_ZONES with --gcs-no-fly (sets arrive in flight)."""
+    return MAX_ZONES if getattr(args, "gcs_no_fly", False) else len(zones.zones)
+
+
 def _zones(args: argparse.Namespace, origin: GeoOrigin) -> NoFlyZones:
+    if getattr(args, "gcs_no_fly", False) and args.guidance != "nmpc":
+        raise InputError(f"--gcs-no-fly needs --guidance nmpc: --guidance {args.guidance} only "
+                         "turns away from no-fly zones (no look-ahead)")
     if not args.no_fly:
         return NoFlyZones("", (), ())
     try:
@@ -213,9 +232,7 @@ def run(args: argparse.Namespace) -> int:
     if args.guidance == "nmpc":
         from companion.nmpc import Nmpc  # CasADi build: only when asked for
 
-        # exactly one slot per zone of --no-fly: each slot costs solve time (docs/benchmarks.md,
-        # "NMPC solve time")
-        guidance = Nmpc(params, max_no_fly=len(cfg["no_fly"].zones))
+        guidance = Nmpc(params, max_no_fly=zone_slots(args, cfg["no_fly"]))
     else:
         guidance = Lvfg(params)
     stop = threading.Event()
@@ -260,7 +277,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             zl = stack.enter_context(ZenohLink(cfg["zopts"], mission=params.mission.name,
                                                uav_id=args.uav_id, pair_id=args.pair_id,
-                                               now=lambda: clock.now() + offset))
+                                               now=lambda: clock.now() + offset,
+                                               gcs_no_fly=args.gcs_no_fly))
         except Exception as exc:  # zenoh raises its own error type (e.g. a busy --listen)
             print(f"relay-companion run: cannot open Zenoh: {exc}", file=sys.stderr)
             return 4
@@ -278,6 +296,7 @@ def run(args: argparse.Namespace) -> int:
             expect_pair=args.pair_id is not None,
             accept_suboptimal=args.nmpc_suboptimal == "accept",
             no_fly=cfg["no_fly"],
+            gcs_no_fly=args.gcs_no_fly,
             on_tick=lambda d: wd.tick(f"{args.uav_id}: {d.text}"),
         )
         t_end = clock.now() + args.duration if args.duration else None
@@ -291,9 +310,10 @@ def run(args: argparse.Namespace) -> int:
             threading.Thread(target=stop_at_end, daemon=True).start()
         wd.ready(f"{args.uav_id}: flying with {link.autopilot}")
         log.info("loop running (%s clock, %s guidance)", args.clock, guidance.name)
-        if cfg["no_fly"].zones:
-            log.info("no-fly zones from %s (%d NMPC zone slots): %s", cfg["no_fly"].path,
-                     getattr(guidance, "zone_slots", 0), cfg["no_fly"].describe())
+        if cfg["no_fly"].zones or args.gcs_no_fly:
+            log.info("no-fly zones from %s (%d NMPC zone slots): %s%s", cfg["no_fly"].path or "no file",
+                     getattr(guidance, "zone_slots", 0), cfg["no_fly"].describe(),
+                     "; and the GCS's sets (--gcs-no-fly)" if args.gcs_no_fly else "")
         comp.run(stop, max_ticks=args.max_ticks or None)
         wd.stopping()
         summary = {"uav_id": args.uav_id, "state": comp.supervisor.state.value,
