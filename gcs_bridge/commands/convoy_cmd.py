@@ -76,7 +76,7 @@ def _err(msg: str) -> int:
     return 2
 
 
-def _origin(text: str | None) -> GeoOrigin:
+def parse_origin(text: str | None) -> GeoOrigin:
     if text is None:
         return default_origin()
     try:
@@ -94,22 +94,22 @@ def _source(args: argparse.Namespace) -> ConvoySource | Route:
         raise ValueError("--plan is for live sources (--mavlink, --nmea); a route plans itself")
     if args.route:
         return load_route(args.route, speed_m_s=args.speed,
-                          origin=_origin(args.origin) if args.origin else None,
+                          origin=parse_origin(args.origin) if args.origin else None,
                           max_speed_m_s=args.max_speed)
     if args.case:
         return builtin_route(args.case)
-    plan = load_route(args.plan, speed_m_s=args.speed, origin=_origin(args.origin) if args.origin else None,
+    plan = load_route(args.plan, speed_m_s=args.speed, origin=parse_origin(args.origin) if args.origin else None,
                       max_speed_m_s=args.max_speed) if args.plan else None
     live: ConvoySource
     if args.mavlink:
         from gcs_bridge.sources.mavlink import MavlinkSource
 
-        live = MavlinkSource(args.mavlink, _origin(args.origin), sysid=args.sysid,
+        live = MavlinkSource(args.mavlink, parse_origin(args.origin), sysid=args.sysid,
                              max_speed_m_s=args.max_speed)
     else:
         from gcs_bridge.sources.nmea import NmeaSource
 
-        live = NmeaSource(args.nmea, _origin(args.origin), max_speed_m_s=args.max_speed)
+        live = NmeaSource(args.nmea, parse_origin(args.origin), max_speed_m_s=args.max_speed)
     if plan is None:
         return live
     from gcs_bridge.sources.plan import PlannedSource
