@@ -107,7 +107,8 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         stat = m.StatusMsg("u1", 1, 10.0, "engaged", autopilot="ardupilot", mode="GUIDED",
                            position_m=(250.0, 150.0, 70.0), course_rad=0.5,
                            orbit=(280.0, 180.0, 70.0, 45.0), in_area=True, leaves_area_in_horizon=False,
-                           solve_ms=42.0, counters={"solver_fail": 1, "loiter_zone_held": 3})
+                           solve_ms=42.0, counters={"solver_fail": 1, "loiter_zone_held": 3,
+                                                    "zones_flown": 1, "zones_gcs_seq": 0})
         _put_until(uav_s, m.key_status(mission, "u1"), m.encode_status(stat), page,
                    "document.querySelector('#uav-u1 .state') && "
                    "document.querySelector('#uav-u1 .state').innerText === 'engaged'")
@@ -132,6 +133,14 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
               if (d[0] > 120 && d[0] > 2 * d[1]) k++; }
             return k; }""")
         assert red >= 10, red
+        # the GCS publishes a zone set (relay-gcs no-fly): drawn too, and u1, which reports
+        # no GCS set flown, is flagged as not on it
+        gset = m.NoFlyMsg(1, 5.0, NoFlyZones("g", ("school",), (NoFlyZone(350.0, 250.0, 20.0),)))
+        _put_until(uav_s, m.key_no_fly(mission), m.encode_no_fly(gset), page,
+                   "window.monitorDebug.zonesDrawn === 2")
+        page.wait_for_function("document.getElementById('uavs').innerText.includes('NOT ON GCS SET 1')",
+                               timeout=5000)
+        assert "zones 1" in page.inner_text("#uavs")
         chain = st.snapshot()["chain"]["state"]
         assert chain in ("connected", "broken")
         page.wait_for_function(f"document.getElementById('chain').innerText.toLowerCase() === '{chain}'",

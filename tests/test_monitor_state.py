@@ -242,3 +242,33 @@ def test_a_failing_snapshot_is_a_500_not_a_dead_server():
         code, _, _ = _get(srv.url + "api/state")
         assert code == 500 and st.bad["snapshot/error"] == 1
         assert _get(srv.url)[0] == 200  # the server still serves
+
+
+def test_gcs_zone_sets_are_drawn_and_a_uav_not_on_the_newest_is_flagged():
+    from companion.guidance import NoFlyZone
+    from companion.no_fly import NoFlyZones
+
+    clock = ManualClock(100.0)
+    board = NoFlyZones("z.toml", ("depot",), (NoFlyZone(0.0, 0.0, 10.0),))
+    st = MonitorState(clock, no_fly=board)
+    st.on_status(KEY.format("u1"), status("u1", 1, position_m=(200.0, 0.0, 60.0),
+                                          counters={"zones_flown": 1, "zones_gcs_seq": 0}))
+    st.on_status(KEY.format("u2"), status("u2", 1, position_m=(0.0, 0.0, 60.0)))
+    s = st.snapshot()
+    assert [z["name"] for z in s["no_fly"]] == ["depot"] and s["no_fly_gcs_seq"] is None
+    assert s["uavs"][0]["zones"] == {"flown": 1, "gcs_seq": 0, "behind": False}
+    assert s["uavs"][1]["zones"] is None  # an older companion: nothing said
+    two = m.NoFlyMsg(2, 50.0, NoFlyZones("g", ("school",), (NoFlyZone(200.0, 0.0, 20.0),)))
+    st.on_no_fly(m.encode_no_fly(two))
+    st.on_no_fly(m.encode_no_fly(m.NoFlyMsg(1, 40.0, NoFlyZones("g", (), ()))))  # older: ignored
+    st.on_no_fly(b'{"schema": "convoy-relay/no-fly", "version": 1, "seq": 3, "stamp_s": 60,'
+                 b' "zones": [{"x_m": 0, "y_m": 0, "radius_m": 0}]}')
+    s = st.snapshot()
+    assert [z["name"] for z in s["no_fly"]] == ["depot", "gcs:school"] and s["no_fly_gcs_seq"] == 2
+    assert s["bad"] == {"no_fly/zone": 1}
+    u1 = s["uavs"][0]
+    assert u1["in_no_fly"] == "gcs:school" and u1["zones"]["behind"] is True
+    st.on_status(KEY.format("u1"), status("u1", 2, position_m=(200.0, 0.0, 60.0),
+                                          counters={"zones_flown": 2, "zones_gcs_seq": 2}))
+    assert st.snapshot()["uavs"][0]["zones"] == {"flown": 2, "gcs_seq": 2, "behind": False}
+

@@ -55,6 +55,8 @@ class ZenohFeed:
                                        lambda s: state.on_plan(str(s.key_expr), s.payload.to_bytes())),
             session.declare_subscriber(key_relay_point(mission),
                                        lambda s: state.on_relay_point(s.payload.to_bytes())),
+            session.declare_subscriber(m.key_no_fly(mission),
+                                       lambda s: state.on_no_fly(s.payload.to_bytes())),
             session.liveliness().declare_subscriber(
                 f"{base}/alive/**",
                 lambda s: state.on_liveliness(str(s.key_expr), str(s.kind).endswith("PUT")),

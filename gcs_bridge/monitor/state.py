@@ -22,6 +22,7 @@ import numpy as np
 from companion import messages as m
 from companion.clock import Clock
 from companion.no_fly import NoFlyZones
+from companion.no_fly_live import GCS_PREFIX
 
 #: link(a_xyz, b_xyz) -> True where the two points can talk (LOS within range)
 LinkFn = Callable[[tuple[float, float, float], tuple[float, float, float]], bool]
@@ -70,6 +71,7 @@ class MonitorState:
         self.gcs_alive: bool | None = None
         self.relay_point: dict[str, Any] | None = None
         self.relay_rx_s = -math.inf
+        self.gcs_no_fly: m.NoFlyMsg | None = None  # the newest zone set relay-gcs no-fly sent
         self.bad: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self._lock = threading.Lock()
@@ -146,6 +148,28 @@ class MonitorState:
             return
         with self._lock:
             self.relay_point, self.relay_rx_s = rp.as_dict(), self.clock.now()
+
+    def on_no_fly(self, payload: bytes) -> None:
+        """A GCS zone set (relay-gcs no-fly): the newest by (stamp, seq) is drawn with the
+        file's zones, named gcs:NAME as the companions name them."""
+        try:
+            msg = m.decode_no_fly(payload)
+        except m.PayloadError as exc:
+            self.bad[f"no_fly/{exc.kind}"] += 1
+            return
+        with self._lock:
+            old = self.gcs_no_fly
+            if old is None or (msg.stamp_s, msg.seq) > (old.stamp_s, old.seq):
+                self.gcs_no_fly = msg
+            self.received["no_fly"] += 1
+
+    def zones(self) -> NoFlyZones:
+        """The zones drawn: the monitor's file, plus the GCS's newest set."""
+        g = self.gcs_no_fly
+        if g is None:
+            return self.no_fly
+        return NoFlyZones(self.no_fly.path, self.no_fly.names + tuple(GCS_PREFIX + n for n in g.zones.names),
+                          self.no_fly.zones + g.zones.zones)
 
     # --- snapshot -----------------------------------------------------------------------
     def _age(self, rx_s: float, now: float) -> float | None:
@@ -252,6 +276,8 @@ class MonitorState:
                     "age_s": age, "stale": age is None or age > self.stale_s,
                 }
             uavs: list[dict[str, Any]] = []
+            zones = self.zones()
+            gcs_seq = self.gcs_no_fly.seq if self.gcs_no_fly is not None else None
             for uid, u in sorted(self.uavs.items()):
                 s = u.status
                 sage = self._age(u.status_rx_s, now)
@@ -263,7 +289,12 @@ class MonitorState:
                 los_in, los_leaves = self._los_check(u, now)
                 pos = s.position_m if s and s.position_m else None
                 uavs.append({
-                    "in_no_fly": None if pos is None else self.no_fly.zone_at(pos[0], pos[1]),
+                    "in_no_fly": None if pos is None else zones.zone_at(pos[0], pos[1]),
+                    # the zones it flies, and whether it is on the GCS's newest set
+                    "zones": None if s is None or "zones_flown" not in s.counters else {
+                        "flown": s.counters["zones_flown"],
+                        "gcs_seq": s.counters.get("zones_gcs_seq", 0),
+                        "behind": gcs_seq is not None and s.counters.get("zones_gcs_seq", 0) < gcs_seq},
                     "id": uid,
                     "alive": u.alive,
                     "state": s.state if s else None, "reason": s.reason if s else "",
@@ -296,7 +327,8 @@ class MonitorState:
                 "chain": chain,
                 "no_fly": [{"name": n, "x_m": z.centre_x_m, "y_m": z.centre_y_m,
                             "radius_m": z.radius_m}
-                           for n, z in zip(self.no_fly.names, self.no_fly.zones, strict=True)],
+                           for n, z in zip(zones.names, zones.zones, strict=True)],
+                "no_fly_gcs_seq": gcs_seq,
                 "bad": dict(self.bad), "received": dict(self.received),
             }
 

@@ -255,7 +255,9 @@
       d.innerHTML = '<td colspan="6">' + esc(u.autopilot) + " " + esc(u.mode) +
         (u.reason ? " &middot; " + esc(u.reason) : "") +
         ' &middot; failures: <span class="' + (fails ? "no" : "yes") + '">' + (fails || "none") + "</span>" +
-        (notes ? ' &middot; notices: <span class="notice">' + notes + "</span>" : "") + "</td>";
+        (notes ? ' &middot; notices: <span class="notice">' + notes + "</span>" : "") +
+        (u.zones ? " &middot; zones " + u.zones.flown + (u.zones.gcs_seq ? " (GCS set " + u.zones.gcs_seq + ")" : "") +
+          (u.zones.behind ? ' <span class="no">NOT ON GCS SET ' + s.no_fly_gcs_seq + "</span>" : "") : "") + "</td>";
       tb.appendChild(d);
     }
     document.getElementById("uavnotes").textContent = s.uavs.length ? "" : "no companion has reported yet";
