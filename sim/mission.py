@@ -76,6 +76,9 @@ class MissionConfig:
     startup_speedup: float = 0.5  # (the companions tick on wall time below ~0.3x)
     faults: tuple[KillRestart, ...] = ()  # processes killed and restarted (sim.mission_faults)
     no_fly_path: Path | None = None  # a no-fly zone file for the companions (--no-fly)
+    # how the zones reach the companions: "file" (their --no-fly) or "gcs" (relay-gcs no-fly
+    # publishes the file, the companions run with --gcs-no-fly, the monitor draws what it gets)
+    no_fly_via: str = "file"
 
 
 @dataclass(slots=True)
@@ -302,6 +305,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
         kept = logs_dir / "no_fly.toml"  # the report reads the zones from here
         kept.write_bytes(cfg.no_fly_path.read_bytes())
         zone_args = ["--no-fly", str(kept)]
+    via_gcs = cfg.no_fly_path is not None and cfg.no_fly_via == "gcs"
+    companion_zones = ["--gcs-no-fly"] if via_gcs else zone_args
     mission = params.mission.name
     gx, gy, gz = cfg.gcs_xyz
     zc = ["--zenoh-mode", "client", "--connect"]
@@ -372,6 +377,9 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             kids.start("convoy", [*script("relay-gcs"), "convoy", *route_args(cfg.case),
                                   "--time", "sim", "--start-s", f"{t0:.3f}", "--params",
                                   str(params_path), "--hold", *zc])
+            if via_gcs:  # the operator's zone file, published by the GCS
+                kids.start("no-fly", [*script("relay-gcs"), "no-fly", zone_args[1], "--params",
+                                      str(params_path), "--quiet", *zc])
             # 6. companions
             for (name, sysid), (pair, _) in zip(FOLLOWERS, reversed(FOLLOWERS)):
                 log = logs_dir / f"{name}-ticks.jsonl"
@@ -386,13 +394,14 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                     "--clock", "telemetry", "--guidance", cfg.guidance,
                     "--origin", f"{origin.lat_deg},{origin.lon_deg},{origin.alt_m}",
                     "--log", str(log), "--tlog", str(tl), "--wait-autopilot", "60",
-                    *zone_args, *cfg.extra_companion_args, *zc])
+                    *companion_zones, *cfg.extra_companion_args, *zc])
             # 7. monitor
             if cfg.monitor:
                 mport = cfg.monitor_port or free_port()
                 mon = kids.start("monitor", [
                     *script("relay-gcs"), "monitor", "--port", str(mport), "--params",
-                    str(params_path), "--gcs", f"{gx},{gy},{gz}", *zone_args, *zc],
+                    str(params_path), "--gcs", f"{gx},{gy},{gz}",
+                    *([] if via_gcs else zone_args), *zc],
                     critical=False)
                 got = wait_for(lambda: log_match(mon, r"on (http://\S+)") or not mon.alive(),
                                cfg.startup_timeout_s, "the operator monitor", kids)
@@ -415,6 +424,11 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             # (before the hand-over: a PX4 companion in OFFBOARD without a track would only
             # hold a position setpoint and the UAV would wander off the orbit)
             wait_for(have_track, cfg.startup_timeout_s, "the companions to get the track", kids)
+            if via_gcs:
+                wait_for(lambda: all((hub.status_of(n) or {}).get("counters", {}).get(
+                    "zones_gcs_seq", 0) >= 1 for n, _ in FOLLOWERS), cfg.startup_timeout_s,
+                    "the companions to fly the GCS's zone set", kids)
+                _say(cfg, "companions fly the GCS's zone set (relay-gcs no-fly)")
             # the operator hands the followers to their companions (PX4: OFFBOARD)
             by_name = {lk.name: lk for lk in links}
 

@@ -226,3 +226,13 @@ def expand_exec(line: str, env: dict[str, str]) -> list[str]:
         else:
             words.append(w)
     return words
+
+
+def zone_set(seq: int, stamp_s: float, *names: str) -> bytes:
+    """A GCS no-fly zone set payload: one 10 m zone per name, 50 m apart."""
+    from companion import messages as m
+    from companion.guidance import NoFlyZone
+    from companion.no_fly import NoFlyZones
+
+    return m.encode_no_fly(m.NoFlyMsg(seq, stamp_s, NoFlyZones(
+        "t", names, tuple(NoFlyZone(50.0 * i, 0.0, 10.0) for i in range(len(names))))))

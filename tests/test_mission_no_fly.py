@@ -4,7 +4,10 @@ paper's Fig. 8 zone (``params/no-fly-case1.toml``) across the orbit the UAVs fly
 
 Asserted on the world's ground truth: the zone is in the way (the orbit circle the companions
 were told to fly crosses it), and neither UAV ever enters it; on the companions' logs: each
-built its NMPC with one zone slot and never said it was inside.
+built its NMPC with one zone slot and never said it was inside. Flown twice: with the zone
+file on the board (``--no-fly``), and published by the GCS (``relay-gcs no-fly`` as its own
+process, companions run with ``--gcs-no-fly``: 8 zone slots, the set applied before the
+hand-over).
 """
 
 from __future__ import annotations
@@ -24,14 +27,14 @@ DURATION_S = 40.0
 ZONES = ROOT / "params" / "no-fly-case1.toml"
 
 
-@pytest.fixture(scope="module")
-def flown(tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
-    base = tmp_path_factory.mktemp("nofly")
+@pytest.fixture(scope="module", params=["file", "gcs"])
+def flown(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
+    base = tmp_path_factory.mktemp(f"nofly-{request.param}")
     table = route_area_table(base / "case1-area.tbl", "case1", DURATION_S)
     cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
                         table_path=table, out_dir=base / "run", duration_s=DURATION_S,
                         speedup=4.0, relay=False, monitor=False, progress=False,
-                        no_fly_path=ZONES)
+                        no_fly_path=ZONES, no_fly_via=request.param)
     return run_mission(cfg)
 
 
@@ -47,7 +50,11 @@ def test_the_uavs_fly_around_a_zone_across_their_orbit(flown: MissionRun) -> Non
     crossing = 0
     for name, _sid in FOLLOWERS:
         log = (run.config.out_dir / "logs" / f"companion-{name}.log").read_text()
-        assert "(1 NMPC zone slots): fig8: (275, 155) m, r 20 m" in log
+        if run.config.no_fly_via == "file":
+            assert "(1 NMPC zone slots): fig8: (275, 155) m, r 20 m" in log
+        else:
+            assert "(8 NMPC zone slots): none; and the GCS's sets" in log
+            assert "no-fly zones now GCS set 1: gcs:fig8: (275, 155) m, r 20 m" in log
         assert "inside no-fly zone" not in log
         ticks = [json.loads(x) for x in run.logs[name].read_text().splitlines()]
         during = [r for r in ticks if r["t"] >= run.t0_sim_s and "orbit0" in r]

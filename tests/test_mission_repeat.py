@@ -168,6 +168,8 @@ def test_cli_refuses_no_fly_with_lvfg_and_a_bad_zone_file(tmp_path: Path,
     assert mission_cmd.run(parser().parse_args(["case1", "--guidance", "lvfg", "--no-fly",
                                                 str(bad)])) == 2
     assert "LVFG only turns away from no-fly zones" in capsys.readouterr().err
+    assert mission_cmd.run(parser().parse_args(["case1", "--no-fly-via", "gcs"])) == 2
+    assert "--no-fly-via gcs needs --no-fly FILE" in capsys.readouterr().err
 
 
 class Fleet:

@@ -17,7 +17,7 @@ import zenoh
 from companion import messages as m
 from companion.zenoh_link import ZenohLink
 from companion.zenoh_session import ZenohOptions, open_session
-from tests.deploy_support import free_port, wait_for
+from tests.deploy_support import free_port, wait_for, zone_set
 
 DEPLOY = Path(__file__).resolve().parent.parent / "companion" / "deploy"
 USERS = {"gcs": "pw-gcs-123", "uav1": "pw-uav1-123", "uav2": "pw-uav2-123",
@@ -71,11 +71,12 @@ def _plan(uav: str, seq: int) -> bytes:
 
 
 def _exchange(port: int, secure: bool) -> tuple[list[str], Any]:
-    """uav2's companion link listens; the GCS, a rogue user and uav1 publish a track, and
-    the rogue and uav1 publish uav1's plan. Returns the track sources delivered and the
-    pair plan seen."""
+    """uav2's companion link listens (with --gcs-no-fly); the GCS, a rogue user and uav1
+    publish a track, the rogue and uav1 publish uav1's plan, and the rogue and the GCS a
+    no-fly zone set (the rogue's newer, lifting every zone). Returns the track sources
+    delivered, the pair plan seen and the zone set in force."""
     link = ZenohLink(_client(port, "uav2", secure=secure), mission="demo", uav_id="uav2",
-                     pair_id="uav1", now=time.monotonic)
+                     pair_id="uav1", now=time.monotonic, gcs_no_fly=True)
     got: list[str] = []
     with link:
         sessions = {u: open_session(_client(port, u, secure=secure))
@@ -94,7 +95,11 @@ def _exchange(port: int, secure: bool) -> tuple[list[str], Any]:
             spoofed = link.pair_plan()
             sessions["uav1"].put(m.key_plan("demo", "uav1"), _plan("uav1", 5))
             wait_for(lambda: link.pair_plan() is not None)
-            return got, (spoofed, link.pair_plan())
+            sessions["rogue"].put(m.key_no_fly("demo"), zone_set(9, 2000.0))  # lifts the zones
+            sessions["gcs"].put(m.key_no_fly("demo"), zone_set(1, 1000.0, "school"))
+            wait_for(lambda: link.no_fly_set() is not None)
+            time.sleep(0.3)
+            return got, (spoofed, link.pair_plan(), link.no_fly_set())
         finally:
             for s in sessions.values():
                 s.close()
@@ -102,17 +107,20 @@ def _exchange(port: int, secure: bool) -> tuple[list[str], Any]:
 
 def test_only_the_gcs_track_and_uav1s_own_plan_are_delivered(router):
     port, secure = router
-    got, (spoofed, plan) = _exchange(port, secure)
+    got, (spoofed, plan, zones) = _exchange(port, secure)
     assert got == ["gcs"]  # the rogue's and uav1's tracks were dropped at the router
     assert spoofed is None  # the rogue could not publish on uav/uav1/plan
     assert plan is not None and plan.msg.seq == 5  # uav1 could
+    # only the GCS may set the zones: the rogue's set (which lifted them) never arrived
+    assert zones is not None and zones.msg.seq == 1 and zones.msg.zones.names == ("school",)
 
 
 def test_control_without_the_secure_config_the_rogue_gets_through(plain_router):
     port, secure = plain_router
-    got, (spoofed, _) = _exchange(port, secure)
+    got, (spoofed, _, zones) = _exchange(port, secure)
     assert "rogue" in got and "gcs" in got
     assert spoofed is not None and spoofed.msg.seq == 50
+    assert zones is not None and zones.msg.seq == 9  # the rogue's newer set won
 
 
 def test_wrong_password_or_no_credentials_cannot_connect(router):

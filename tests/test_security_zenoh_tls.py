@@ -40,7 +40,7 @@ from companion.zenoh_session import (
 from gcs_bridge.convoy import TrackConfig, publish_loop
 from gcs_bridge.routes import Route
 from gcs_bridge.sources.route_player import RoutePlayer
-from tests.deploy_support import free_port, wait_for
+from tests.deploy_support import free_port, wait_for, zone_set
 from tests.tls_certs import Pki, have_openssl, issue, make_ca
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -108,7 +108,7 @@ def _route() -> Route:
 
 def _link(port: int, ca: Pki, uav: str = "uav2", **kw: Any) -> ZenohLink:
     return ZenohLink(_client(port, ca, uav, **kw), mission=MISSION, uav_id=uav, pair_id="uav1",
-                     now=time.monotonic)
+                     now=time.monotonic, gcs_no_fly=True)
 
 
 def _track(seq: int, source: str) -> bytes:
@@ -230,8 +230,14 @@ def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any, int]:
             spoofed = link.pair_plan()
             sessions["uav1"].put(m.key_plan(MISSION, "uav1"), _plan("uav1", 5))
             wait_for(lambda: link.pair_plan() is not None and link.pair_plan().msg.seq == 5)  # type: ignore[union-attr]
+            # a zone set: the rogue's (newer, lifting every zone), then the GCS's
+            sessions["rogue"].put(m.key_no_fly(MISSION), zone_set(9, 2000.0))
+            sessions["gcs"].put(m.key_no_fly(MISSION), zone_set(1, 1000.0, "school"))
+            wait_for(lambda: link.no_fly_set() is not None)
+            time.sleep(0.3)
+            zones = link.no_fly_set()
             others = [b for b in eavesdropped if m.decode_track(b).source != "rogue"]
-            return got, spoofed, link.pair_plan(), len(others)
+            return got, spoofed, (link.pair_plan(), zones), len(others)
         finally:
             for s in sessions.values():
                 s.close()
@@ -240,8 +246,9 @@ def _exchange(port: int, ours: Pki) -> tuple[list[str], Any, Any, int]:
 def test_cert_common_names_admit_gcs_and_uav1_and_refuse_the_rogue(pki, port):
     ours, _ = pki
     with open_session(_router(port, ours)):
-        got, spoofed, plan, eavesdropped = _exchange(port, ours)
+        got, spoofed, (plan, zones), eavesdropped = _exchange(port, ours)
     assert got == ["gcs"]  # rogue's and uav1's tracks dropped at the router
+    assert zones is not None and zones.msg.seq == 1  # only CN gcs may set the no-fly zones
     assert eavesdropped == 0  # CN rogue is not in the fleet: it receives nothing
     assert spoofed is None  # rogue (a valid certificate, CN rogue) cannot publish uav1's plan
     assert plan is not None and plan.msg.seq == 5  # CN uav1 can
@@ -250,8 +257,9 @@ def test_cert_common_names_admit_gcs_and_uav1_and_refuse_the_rogue(pki, port):
 def test_control_without_access_control_the_rogue_gets_through(pki, port):
     ours, _ = pki
     with open_session(_router(port, ours, acl=False)):
-        got, spoofed, _, eavesdropped = _exchange(port, ours)
+        got, spoofed, (_, zones), eavesdropped = _exchange(port, ours)
     assert "rogue" in got and "gcs" in got and eavesdropped >= 1
+    assert zones is not None and zones.msg.seq == 9  # the rogue's newer set won
     assert spoofed is not None and spoofed.msg.seq == 1
 
 

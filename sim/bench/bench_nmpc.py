@@ -156,6 +156,8 @@ def run(quick: bool) -> dict[str, Any]:
             "max_no_fly": 4},
         "the same with 1 zone slot and a 15 m zone on the orbit (--no-fly, zone escape on)": {
             "max_no_fly": 1, ZONE_ON_ORBIT: True},
+        "the same with 8 zone slots (--gcs-no-fly) and the 15 m zone on the orbit": {
+            "max_no_fly": 8, ZONE_ON_ORBIT: True},
         "sqpmethod+daqp, Gauss-Newton, interpreted": {"backend": "interpreted"},
         "sqpmethod+qrqp, Gauss-Newton, interpreted": {"backend": "interpreted", "qpsol": "qrqp"},
         "sqpmethod+daqp, exact Hessian, interpreted": {"backend": "interpreted", "hessian": "exact"},

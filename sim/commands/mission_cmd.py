@@ -140,6 +140,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-fly", default=None, metavar="FILE",
                    help="no-fly zone file for the companions (TOML; e.g. params/no-fly-case1.toml, "
                         "the paper's Fig. 8 zone); NMPC only")
+    p.add_argument("--no-fly-via", choices=["file", "gcs"], default="file",
+                   help="how the zones reach the companions: their --no-fly file (default) or "
+                        "published by relay-gcs no-fly to companions run with --gcs-no-fly")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -178,7 +181,8 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         monitor_port=args.monitor_port, progress=not args.quiet,
         monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None,
         overrides=tuple(args.overrides), faults=tuple(getattr(args, "faults", ())),
-        no_fly_path=Path(args.no_fly) if getattr(args, "no_fly", None) else None)
+        no_fly_path=Path(args.no_fly) if getattr(args, "no_fly", None) else None,
+        no_fly_via=getattr(args, "no_fly_via", "file"))
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -249,6 +253,9 @@ def plan(args: argparse.Namespace) -> tuple[tuple[str, ...], tuple[str, ...]] | 
 def check_zones(args: argparse.Namespace) -> None:
     """A --no-fly file is valid on the default map (ValueError naming file, zone and key)
     before any table is built or process started."""
+    if getattr(args, "no_fly_via", "file") == "gcs" and not getattr(args, "no_fly", None):
+        raise ValueError("--no-fly-via gcs needs --no-fly FILE (the zone file relay-gcs no-fly "
+                         "publishes)")
     if getattr(args, "no_fly", None):
         from companion.no_fly import load_no_fly
         from gcs_bridge.urban import load_default_map
