@@ -116,27 +116,27 @@ class ZenohLink(DropCounters):
     def _payload(sample: Any) -> bytes:
         return bytes(sample.payload.to_bytes())
 
-    def _on_track(self, sample: Any) -> None:
+    def _decode(self, what: str, decode: Callable[[bytes], Any], sample: Any) -> Any:
+        """The sample's payload decoded, or None (counted per kind, ``what_kind``)."""
         try:
-            msg = m.decode_track(self._payload(sample))
+            return decode(self._payload(sample))
         except m.PayloadError as exc:
-            self.count(f"track_{exc.kind}", str(exc))
-            return
+            self.count(f"{what}_{exc.kind}", str(exc))
         except Exception as exc:  # anything else a hostile payload might trigger
-            self.count("track_error", f"{exc.__class__.__name__}: {exc}")
+            self.count(f"{what}_error", f"{exc.__class__.__name__}: {exc}")
+        return None
+
+    def _on_track(self, sample: Any) -> None:
+        msg = self._decode("track", m.decode_track, sample)
+        if msg is None:
             return
         with self._lock:
             self._tracks.append(Received(msg, self._now()))
             del self._tracks[:-8]
 
     def _on_pair_plan(self, sample: Any) -> None:
-        try:
-            msg = m.decode_plan(self._payload(sample))
-        except m.PayloadError as exc:
-            self.count(f"plan_{exc.kind}", str(exc))
-            return
-        except Exception as exc:
-            self.count("plan_error", f"{exc.__class__.__name__}: {exc}")
+        msg = self._decode("plan", m.decode_plan, sample)
+        if msg is None:
             return
         if msg.uav_id != self.pair_id:
             self.count("plan_wrong_uav", f"plan says uav {msg.uav_id!r} on {self.pair_id}'s key")
@@ -150,13 +150,8 @@ class ZenohLink(DropCounters):
             self.count("plan_old", quiet=True)
 
     def _on_no_fly(self, sample: Any) -> None:
-        try:
-            msg = m.decode_no_fly(self._payload(sample))
-        except m.PayloadError as exc:
-            self.count(f"no_fly_{exc.kind}", str(exc))
-            return
-        except Exception as exc:
-            self.count("no_fly_error", f"{exc.__class__.__name__}: {exc}")
+        msg = self._decode("no_fly", m.decode_no_fly, sample)
+        if msg is None:
             return
         with self._lock:
             old = self._no_fly
