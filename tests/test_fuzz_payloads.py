@@ -20,7 +20,7 @@ from companion import messages as m
 from companion.convoy_predict import ConvoyTrack, TrackRejected
 
 FAST = settings(deadline=None, suppress_health_check=list(HealthCheck), max_examples=800)
-DECODERS = [m.decode_track, m.decode_plan, m.decode_status, m.decode_sim_clock]
+DECODERS = [m.decode_track, m.decode_plan, m.decode_status, m.decode_sim_clock, m.decode_no_fly]
 
 json_scalar = st.one_of(
     st.none(), st.booleans(), st.integers(), st.integers(-2**70, 2**70),
@@ -47,12 +47,15 @@ def _valid(schema: str) -> dict[str, Any]:
     elif schema == m.STATUS_SCHEMA:
         base.update(uav_id="uav1", state="engaged", position_m=[1.0, 2.0, 3.0],
                     orbit=[0.0, 0.0, 80.0, 60.0], counters={"ticks": 3}, in_area=True)
+    elif schema == m.NO_FLY_SCHEMA:
+        base.update(zones=[{"name": "a", "x_m": 10.0, "y_m": 20.0, "radius_m": 15.0},
+                           {"x_m": -50.0, "y_m": 0.0, "radius_m": 5.0}])
     else:
         base.update(t_s=12.0)
     return base
 
 
-SCHEMAS = [m.TRACK_SCHEMA, m.PLAN_SCHEMA, m.STATUS_SCHEMA, m.SIM_CLOCK_SCHEMA]
+SCHEMAS = [m.TRACK_SCHEMA, m.PLAN_SCHEMA, m.STATUS_SCHEMA, m.SIM_CLOCK_SCHEMA, m.NO_FLY_SCHEMA]
 DECODER_OF = dict(zip(SCHEMAS, DECODERS, strict=True))
 
 
@@ -68,6 +71,12 @@ def _check_decoded(out: Any) -> None:
                                   for p in pts for v in (p.t_s, p.x_m, p.y_m))
         ts = [p.t_s for p in out.recent]
         assert all(b > a for a, b in itertools.pairwise(ts))
+    elif isinstance(out, m.NoFlyMsg):
+        z = out.zones
+        assert len(z.zones) <= 8 and len(set(z.names)) == len(z.names)
+        assert all(math.isfinite(c.centre_x_m) and math.isfinite(c.centre_y_m)
+                   and math.hypot(c.centre_x_m, c.centre_y_m) <= 20000.0
+                   and 0.0 < c.radius_m <= 5000.0 for c in z.zones)
     elif isinstance(out, m.PlanMsg):
         assert out.points and all(math.isfinite(v) for p in out.points
                                   for v in (p.t_s, p.x_m, p.y_m, p.z_m))
@@ -84,13 +93,14 @@ def test_random_bytes_only_ever_raise_payload_error(data, which):
     try:
         _check_decoded(which(data))
     except m.PayloadError as exc:
-        assert exc.kind in ("json", "schema", "version", "field", "time", "size")
+        assert exc.kind in ("json", "schema", "version", "field", "time", "size", "zone")
 
 
 @settings(deadline=None, suppress_health_check=list(HealthCheck), max_examples=400)
 @given(schema=st.sampled_from(SCHEMAS), key=st.sampled_from(
     ["recent", "planned", "points", "seq", "stamp_s", "uav_id", "state", "fix_ok", "source",
-     "position_m", "orbit", "counters", "t_s", "version", "schema", "in_area", "solve_ms"]),
+     "position_m", "orbit", "counters", "t_s", "version", "schema", "in_area", "solve_ms",
+     "zones"]),
     value=json_value, drop=st.booleans())
 def test_mutated_valid_payloads_decode_within_contract_or_are_refused(schema, key, value, drop):
     obj = _valid(schema)
@@ -233,3 +243,20 @@ def test_regression_subnormal_time_steps_found_by_the_fuzzer():
     tr = ConvoyTrack()
     tr.update(m.decode_track(_dump_loose(obj)), 0.0)
     assert np.isfinite(tr.predict(np.array([0.0, -5e-324, 1.0]), 0.0).xy_m).all()
+
+
+@FAST
+@given(i=st.integers(0, 1), key=st.sampled_from(["name", "x_m", "y_m", "radius_m", "lat_deg", "r"]),
+       value=json_value, drop=st.booleans())
+def test_mutated_zones_are_checked_one_by_one(i, key, value, drop):
+    obj = _valid(m.NO_FLY_SCHEMA)
+    zone = obj["zones"][i]
+    if drop:
+        zone.pop(key, None)
+    else:
+        zone[key] = value
+    try:
+        _check_decoded(m.decode_no_fly(_dump_loose(obj)))
+    except m.PayloadError as exc:
+        assert exc.kind in ("zone", "json")
+
