@@ -57,8 +57,11 @@ def test_dead_companion_leaves_the_uav_circling_the_last_orbit(flown: MissionRun
     run = flown
     cp = run.params.companion
     assert cp.guided_loiter_period_s > 0
-    kill_sim = run.t0_sim_s + KILL.at_s
-    rows = [r for r in _ticks(run, "uav1") if r["t"] < kill_sim]
+    # every tick before the restart: the companion lives until the SIGKILL lands, which can
+    # be a tick after the kill's mission time (a CI run had one more loiter point sent at
+    # exactly t0 + 24 s, and the test checked the circle against the one before, 21 m off)
+    restart_sim = run.t0_sim_s + KILL.up_s
+    rows = [r for r in _ticks(run, "uav1") if r["t"] < restart_sim]
     # while it commanded, it aimed ArduPlane's loiter point at its orbit: on the first
     # commanding tick, then at least every period (or sooner, as the orbit moved)
     aims = [(r["t"], s) for r in rows for s in r.get("sent", []) if s["kind"] == "guided_loiter"]
