@@ -166,6 +166,10 @@ class Guidance(Protocol):
 
     def step(self, inp: GuidanceInput) -> GuidanceOutput: ...
 
+    def not_flown(self) -> None:
+        """The loop flew another law than the last step's output (its plan is not what the
+        UAV follows)."""
+
     def reset(self) -> None: ...
 
 

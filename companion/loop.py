@@ -434,6 +434,7 @@ class Companion:
                 self.counters.guidance_status["suboptimal_rejected"] = \
                     self.counters.guidance_status.get("suboptimal_rejected", 0) + 1
                 why = f"{g.name} suboptimal, rejected"
+                g.not_flown()  # (so a failed solve next tick does not shift it)
                 continue  # an iterate stopped at max_iter: LVFG flies this tick
             if g is self.fallback and out.status == GuidanceStatus.OK and not self.approaching:
                 detail = "; ".join(x for x in (why, "LVFG", out.detail) if x)

@@ -172,6 +172,9 @@ class Lvfg:
     def reset(self) -> None:
         self.counters = GuidanceCounters()
 
+    def not_flown(self) -> None:
+        """(Nothing kept between steps: LVFG needs no telling.)"""
+
     def control(
         self,
         x: FloatArray,

@@ -246,6 +246,9 @@ class Nmpc:
                     self.backend_note = f"code generation unavailable ({exc}): interpreted"
         self.counters = GuidanceCounters()
         self._last: Plan | None = None
+        # whether the UAV flew _last (the loop may fly another law instead: not_flown); the
+        # shifted-plan fallback only shifts a flown plan, the warm start any
+        self._last_flown = False
         self._lam: FloatArray | None = None
         w = params.nmpc
         self.circulation = CirculationMonitor(w.wrong_way_s, w.wrong_way_ratio, 3.0 * self._ts)
@@ -407,9 +410,16 @@ class Nmpc:
         self._zbuf = np.zeros(nw + npar + nw + ng)
 
     # ------------------------------------------------------------------ tick
+    def not_flown(self) -> None:
+        """The loop flew another law than this step's plan (e.g. a suboptimal iterate it
+        refused): the plan still warm-starts the next solve, but a failed solve falls back to
+        LVFG, not to shifting a plan the UAV never followed."""
+        self._last_flown = False
+
     def reset(self) -> None:
         self.counters = GuidanceCounters()
         self._last = None
+        self._last_flown = False
         self._lam = None
         self._lvfg.reset()
         self.circulation.reset()
@@ -536,7 +546,7 @@ class Nmpc:
                 states = y[a : a + NX * (self._n + 1)].reshape(self._n + 1, NX)
         self._lam = None if repaired else y[nw + 1 : nw + 1 + nw + ng].copy()
         plan = Plan(stamp_s=inp.state.stamp_s, ts_s=self._ts, states=states, controls=controls)
-        self._last = plan
+        self._last, self._last_flown = plan, True
         converged = kkt <= self._kkt_tol * (1.0 + abs(cost)) and not repaired
         status = GuidanceStatus.OK if converged else GuidanceStatus.SUBOPTIMAL
         if converged:
@@ -649,7 +659,7 @@ class Nmpc:
 
     def _fallback(self, inp: GuidanceInput, x0: FloatArray, t0: float, why: str) -> GuidanceOutput:
         c = self.counters
-        u = self._shifted_last(inp)
+        u = self._shifted_last(inp) if self._last_flown else None
         if u is not None:
             steps = self._steps_since_last(inp)
             c.fallback_shift += 1
@@ -673,7 +683,7 @@ class Nmpc:
         else:
             c.fallback_lvfg += 1
             status = GuidanceStatus.FALLBACK_LVFG
-        self._last = None  # an LVFG plan is not shifted as if it were the NMPC's own
+        self._last, self._last_flown = None, False  # an LVFG plan is not shifted as the NMPC's own
         return GuidanceOutput(
             plan=out.plan,
             command=out.command,

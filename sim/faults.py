@@ -100,6 +100,9 @@ class FaultyGuidance:
     def reset(self) -> None:
         self.inner.reset()
 
+    def not_flown(self) -> None:
+        self.inner.not_flown()
+
     def step(self, inp: GuidanceInput) -> GuidanceOutput:
         k = self.faults.calls
         self.faults.calls += 1

@@ -272,6 +272,9 @@ class Broken:
     def reset(self):
         pass
 
+    def not_flown(self):
+        pass
+
 
 def test_solver_failure_falls_back_to_lvfg_counted(rig, params):
     comp, clock, link, bus, _ = rig
@@ -318,6 +321,9 @@ class Slow:
 
     def reset(self):
         self.inner.reset()
+
+    def not_flown(self):
+        self.inner.not_flown()
 
 
 def test_overrun_is_counted_on_the_injected_clock(rig, params):

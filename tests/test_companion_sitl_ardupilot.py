@@ -143,6 +143,9 @@ class _Exploding:
     def reset(self):
         pass
 
+    def not_flown(self):
+        pass
+
 
 def test_solver_failure_and_missing_pair_fly_lvfg_alone(params, table):
     with sitl(params, table, expect_pair=True) as s:

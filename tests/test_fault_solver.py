@@ -119,3 +119,32 @@ def test_seeded_random_faults_are_deterministic_and_never_skip_a_command(params,
         FaultPlan(fail_p=1.5)
     with pytest.raises(InjectedSolverFailure):
         FaultyGuidance(nmpc, FaultPlan(fail_calls=frozenset({0}))).step(None)  # type: ignore[arg-type]
+
+
+def test_a_plan_the_loop_did_not_fly_is_not_shifted_by_the_next_fallback(params, nmpc_and_timer):
+    """A suboptimal iterate the loop refused (it flew LVFG instead) still warm-starts the next
+    solve, but a failed solve after it falls back to LVFG, not to shifting a plan the UAV
+    never followed (a SITL run with such shifts flew into a no-fly zone)."""
+    from companion.datatypes import Orbit
+    from companion.guidance import GuidanceInput
+    from companion.loop_ports import fixed_lookup
+
+    nmpc, timer = nmpc_and_timer
+    n = nmpc.horizon
+    orbits = fixed_lookup(Orbit(0.0, 0.0, 80.0, params.orbit.r_d_m), n + 1)
+
+    def inp(t: float) -> GuidanceInput:
+        return GuidanceInput(VehicleState(stamp_s=t, x_m=params.orbit.r_d_m, y_m=0.0, z_m=80.0,
+                                          chi_rad=1.5708, gamma_rad=0.0, airspeed_m_s=20.0),
+                             orbits, params.orbit.r_d_m)
+
+    for refused, want in ((False, GuidanceStatus.FALLBACK_SHIFT),
+                          (True, GuidanceStatus.FALLBACK_LVFG)):
+        nmpc.reset()
+        timer.disarm()
+        assert nmpc.step(inp(100.0)).status in (GuidanceStatus.OK, GuidanceStatus.SUBOPTIMAL)
+        if refused:
+            nmpc.not_flown()
+        timer.arm(0.7)  # the next solve is late
+        assert nmpc.step(inp(100.5)).status == want
+        timer.disarm()

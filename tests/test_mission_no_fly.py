@@ -4,10 +4,12 @@ paper's Fig. 8 zone (``params/no-fly-case1.toml``) across the orbit the UAVs fly
 
 Asserted on the world's ground truth: the zone is in the way (the orbit circle the companions
 were told to fly crosses it), and neither UAV ever enters it; on the companions' logs: each
-built its NMPC with one zone slot and never said it was inside. Flown twice: with the zone
-file on the board (``--no-fly``), and published by the GCS (``relay-gcs no-fly`` as its own
+built its NMPC with one zone slot and never said it was inside. Flown three times: with the
+zone file on the board (``--no-fly``); published by the GCS (``relay-gcs no-fly`` as its own
 process, companions run with ``--gcs-no-fly``: 8 zone slots, the set applied before the
-hand-over).
+hand-over); and with the NMPC held to one SQP iteration and its iterates refused
+(``--set nmpc.max_iter=1``, ``--nmpc-suboptimal lvfg``), so that LVFG, the approach and
+fallback law, flies nearly every tick with the zones.
 """
 
 from __future__ import annotations
@@ -27,14 +29,17 @@ DURATION_S = 40.0
 ZONES = ROOT / "params" / "no-fly-case1.toml"
 
 
-@pytest.fixture(scope="module", params=["file", "gcs"])
+@pytest.fixture(scope="module", params=["file", "gcs", "lvfg-fallback"])
 def flown(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
     base = tmp_path_factory.mktemp(f"nofly-{request.param}")
     table = route_area_table(base / "case1-area.tbl", "case1", DURATION_S)
+    fallback = request.param == "lvfg-fallback"
     cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
                         table_path=table, out_dir=base / "run", duration_s=DURATION_S,
                         speedup=4.0, relay=False, monitor=False, progress=False,
-                        no_fly_path=ZONES, no_fly_via=request.param)
+                        no_fly_path=ZONES, no_fly_via="gcs" if request.param == "gcs" else "file",
+                        overrides=("nmpc.max_iter=1",) if fallback else (),
+                        extra_companion_args=("--nmpc-suboptimal", "lvfg") if fallback else ())
     return run_mission(cfg)
 
 
@@ -59,6 +64,9 @@ def test_the_uavs_fly_around_a_zone_across_their_orbit(flown: MissionRun) -> Non
         ticks = [json.loads(x) for x in run.logs[name].read_text().splitlines()]
         during = [r for r in ticks if r["t"] >= run.t0_sim_s and "orbit0" in r]
         assert len(during) > 60
+        if run.config.extra_companion_args:  # LVFG flew (nearly) the whole mission
+            lvfg = sum(r.get("guidance") == "fallback_lvfg" for r in during)
+            assert lvfg >= 0.8 * len(during), (lvfg, len(during))
         # the orbit circle crosses the zone on some ticks: a UAV flying it would enter
         for r in during:
             d = math.hypot(r["orbit0"][0] - zone.centre_x_m, r["orbit0"][1] - zone.centre_y_m)

@@ -51,6 +51,9 @@ class _Recorder:
     def reset(self) -> None:
         self.inner.reset()
 
+    def not_flown(self) -> None:
+        self.inner.not_flown()
+
     def step(self, inp: GuidanceInput) -> GuidanceOutput:
         t0 = time.perf_counter()
         out = self.inner.step(inp)
