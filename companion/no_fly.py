@@ -60,6 +60,11 @@ class NoFlyZones:
         return tuple(NoFlyZone(z.centre_x_m, z.centre_y_m, z.radius_m + margin_m)
                      for z in self.zones)
 
+    def plus(self, other: NoFlyZones, prefix: str, path: str) -> NoFlyZones:
+        """These zones and ``other``'s, its names prefixed (the GCS's set on a board's file)."""
+        return NoFlyZones(path, self.names + tuple(prefix + n for n in other.names),
+                          self.zones + other.zones)
+
     def zone_at(self, x_m: float, y_m: float) -> str | None:
         """The name of the zone (as given, not grown) that (x, y) is inside, or None."""
         return next((n for n, z in zip(self.names, self.zones, strict=True)

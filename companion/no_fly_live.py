@@ -58,9 +58,6 @@ class LiveZones:
             self.refused += 1
             return Offer.TOO_MANY
         self.gcs_stamp_s, self.gcs_seq = key
-        self.current = NoFlyZones(
-            f"{self.board.path or 'no file'} + GCS set {msg.seq}",
-            self.board.names + tuple(GCS_PREFIX + n for n in msg.zones.names),
-            self.board.zones + msg.zones.zones,
-        )
+        self.current = self.board.plus(msg.zones, GCS_PREFIX,
+                                       f"{self.board.path or 'no file'} + GCS set {msg.seq}")
         return Offer.APPLIED

@@ -168,8 +168,7 @@ class MonitorState:
         g = self.gcs_no_fly
         if g is None:
             return self.no_fly
-        return NoFlyZones(self.no_fly.path, self.no_fly.names + tuple(GCS_PREFIX + n for n in g.zones.names),
-                          self.no_fly.zones + g.zones.zones)
+        return self.no_fly.plus(g.zones, GCS_PREFIX, self.no_fly.path)
 
     # --- snapshot -----------------------------------------------------------------------
     def _age(self, rx_s: float, now: float) -> float | None:
