@@ -46,7 +46,7 @@ def _err(msg: str) -> int:
     return 2
 
 
-def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+def run(args: argparse.Namespace) -> int:
     try:
         params = load_params(args.params or default_params_path())
         mission = args.mission or params.mission.name
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         opts = options_from_args(args)
     except (ParamsError, NoFlyError, ValueError, ZenohConfigError) as exc:
         return _err(str(exc))
-    stop = stop or threading.Event()
+    stop = threading.Event()  # (Ctrl-C ends the loop)
     sent = 0
     print(f"zone set {zf.msg.seq} ({len(zf.msg.zones.zones)} zones): {zf.msg.zones.describe()}",
           flush=True)
