@@ -325,7 +325,8 @@ class Companion:
                 d.state == State.WAITING
                 or (d.state == State.RELEASED and t0 - self._released_s >= RELEASE_QUIET_S)):
             # PX4 only (ArduPlane sends nothing): the setpoint stream OFFBOARD needs, which
-            # PX4 ignores outside OFFBOARD (a position setpoint where the vehicle is)
+            # PX4 ignores outside OFFBOARD (the aircraft's own attitude held: the switch
+            # changes nothing; in OFFBOARD without a command, a point it loiters about)
             try:
                 sent += adapter.prime(state, t0)
             except CommandRefused as exc:  # a non-finite or absurd state: nothing sent

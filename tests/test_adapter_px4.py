@@ -4,6 +4,7 @@ option, priming, hold, stall guard, envelope, the bank slew after (re-)engagemen
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 from pymavlink import mavutil
@@ -81,13 +82,46 @@ def test_position_velocity_option_follows_the_plan(params):
     assert vd == pytest.approx(-1.0)
 
 
+def test_prime_holds_the_aircraft_s_attitude_until_offboard_then_a_latched_point(params):
+    port = RecordingPort()
+    ad = Px4Adapter(port, params, ORIGIN)
+    hold = px4_state(mode="AUTO.LOITER", bank_rad=-0.7, gamma_rad=0.05, airspeed_m_s=18.0)
+    (s,) = ad.prime(hold, 1.0)
+    (a,) = port.of("attitude")
+    assert port.of("position") == [] and a[1] == 0x07  # attitude + thrust, not a point
+    roll, pitch, _ = quaternion_to_euler(a[2])
+    assert roll == pytest.approx(-0.7, abs=1e-6)  # the measured bank: the switch changes nothing
+    assert pitch == pytest.approx(0.05 + trim_pitch(-0.006, 0.078, 20.0, 18.0, -0.7), abs=1e-6)
+    assert 0.0 < a[3] < 1.0 and s.values["prime"] == 1.0
+    assert ad.prime(replace(hold, bank_rad=0.2), 1.05) == []  # the stream rate holds
+    ad.prime(replace(hold, bank_rad=0.2), 1.1)
+    assert quaternion_to_euler(port.of("attitude")[-1][2])[0] == pytest.approx(0.2, abs=1e-6)
+    ad.prime(replace(hold, bank_rad=1.2), 1.2)  # beyond the envelope: clamped
+    roll = quaternion_to_euler(port.of("attitude")[-1][2])[0]
+    assert roll == pytest.approx(math.radians(params.envelope.bank_max_deg), abs=1e-6)
+    ad.prime(replace(hold, bank_rad=math.nan, gamma_rad=math.inf), 1.3)  # unknown: level
+    roll, pitch, _ = quaternion_to_euler(port.of("attitude")[-1][2])
+    assert roll == pytest.approx(0.0, abs=1e-9) and math.isfinite(pitch)
+    for k, bad in enumerate(({"airspeed_m_s": math.nan}, {"chi_rad": math.inf})):
+        n_att = len(port.of("attitude"))
+        with pytest.raises(CommandRefused):
+            ad.prime(replace(hold, **bad), 1.4 + 0.1 * k)
+        assert len(port.of("attitude")) == n_att  # nothing sent
+    assert ad.refused == 2
+    # in OFFBOARD without a command (no track yet): a point latched where it first was
+    ad.prime(px4_state(x_m=5.0), 2.0)
+    ad.prime(px4_state(x_m=60.0), 2.1)
+    ps = port.of("position")
+    assert len(ps) == 2 and ps[0][1] & 8 and ps[0][1] & 16 and ps[0][1] & 32  # position only
+    assert ps[0][2:4] == ps[1][2:4] == ORIGIN.enu_to_mavlink((5.0, 0.0, 80.0))[:2]
+    ad.prime(hold, 2.2)  # out of OFFBOARD again: attitude, and the next wait latches afresh
+    ad.prime(px4_state(x_m=60.0), 2.3)
+    assert port.of("position")[-1][2:4] == ORIGIN.enu_to_mavlink((60.0, 0.0, 80.0))[:2]
+
+
 def test_prime_hold_release_and_refusals(params):
     port = RecordingPort()
     ad = Px4Adapter(port, params, ORIGIN)
-    ad.prime(px4_state(mode="AUTO.LOITER", x_m=5.0), 1.0)
-    (p,) = port.of("position")
-    assert p[1] & 8 and p[1] & 16 and p[1] & 32  # position only: velocity ignored
-    port.calls.clear()
     ad.hold(Orbit(10.0, 20.0, 90.0, 45.0), px4_state(), 2.0)
     assert port.of("command_int", mav.MAV_CMD_DO_REPOSITION) == []  # PX4: no direction in it
     (orb,) = port.of("command_int", mav.MAV_CMD_DO_ORBIT)
@@ -494,3 +528,32 @@ def test_emulated_px4_restarted_companion_slews_from_the_planes_bank(flight, par
     for t, r in rolls:
         assert r - s0.bank_rad <= rate * (t + ad.stream_period_s) + math.radians(3.0), (t, rolls)
     assert rolls[-1][1] > s0.bank_rad + math.radians(15.0)  # and it does roll right
+
+
+def test_emulated_px4_switch_to_offboard_keeps_the_hold_s_bank(params):
+    """The operator's OFFBOARD switch while the companion primes: nothing changes until the
+    first command. With a position setpoint latched at the start of the wait, PX4 turned
+    for that point at the switch (SITL: 54 deg of bank the wrong way, 80 m off the orbit)."""
+    cfg = VehicleConfig(personality="px4", udp_port=0, tcp_port=-1, boot_delay_s=0.0,
+                        start="air", start_alt_m=120.0)
+    with World([cfg], speedup=None) as w:
+        f = Flight(w, params)
+        v = w.vehicles[0].vehicle
+        f.link.pump(0.5)
+        lat, lon = v.latlon_of(150.0, 0.0)  # parked counter-clockwise, as the mission does
+        assert f.link.int_(mav.MAV_CMD_DO_ORBIT, -45.0, math.nan, math.nan, math.nan,
+                           int(lat * 1e7), int(lon * 1e7), 120.0) == mav.MAV_RESULT_ACCEPTED
+        for _ in range(60):  # 30 s in Hold, primed at 2 Hz as the companion's loop does
+            f.ad.prime(replace(f.state(), mode="AUTO.LOITER"), w.t_s)
+            f.link.pump(0.5)
+        f.ad.prime(replace(f.state(), mode="AUTO.LOITER"), w.t_s)
+        bank0 = f.state().bank_rad
+        assert bank0 < -0.3  # circling left
+        assert f.link.long(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+        assert v.mode == (6 << 16)
+        banks = []
+        for _ in range(10):  # up to the companion's next tick (0.5 s): primed, no command
+            f.link.pump(0.05)
+            banks.append(f.state().bank_rad)
+        assert max(abs(b - bank0) for b in banks) < math.radians(8.0), (bank0, banks)
+        f.link.close()

@@ -14,6 +14,7 @@ from pymavlink import mavutil
 
 from companion import messages as m
 from companion.adapters import make_adapter
+from companion.adapters.base import quaternion_to_euler
 from companion.clock import ManualClock
 from companion.datatypes import OrbitLookup, VehicleState
 from companion.guidance import GuidanceStatus
@@ -389,7 +390,9 @@ def test_px4_primes_while_waiting_and_streams_while_engaged(params):
                      clock=clock, bus=bus)
     feed(bus, clock)
     assert tick(comp, clock).state == State.WAITING
-    assert link.of("position") and not link.of("attitude")  # priming, so OFFBOARD can start
+    # priming, so OFFBOARD can start: the aircraft's own attitude held, not a point to fly to
+    assert link.of("attitude") and not link.of("position")
+    assert all(s.values.get("prime") == 1.0 for s in comp.last_sent)
     link.vs = replace(link.vs, mode="OFFBOARD")
     link.calls.clear()
     feed(bus, clock)
@@ -453,11 +456,12 @@ def test_px4_release_stops_guidance_at_once_but_keeps_the_priming_stream(params)
         for _ in range(5):
             clock.advance(0.1)
             comp.stream()
-    assert not link.of("attitude")  # no guidance from the release on
-    pos = link.of("position")
-    assert pos and all(p[1] & 8 for p in pos)  # only position-hold setpoints, velocity ignored
-    lat, lon, _ = ORIGIN.enu_to_mavlink((-20.0, 30.0, 70.0))
-    assert abs(pos[0][2] - lat) <= 2 and abs(pos[0][3] - lon) <= 2  # where it is, not the plan
+    # no guidance from the release on: only the priming stream, which holds the aircraft's
+    # own (level) attitude, never a turn toward the orbit
+    assert not link.of("position")
+    att = link.of("attitude")
+    assert att and all(abs(quaternion_to_euler(a[2])[0]) < 1e-9 for a in att)
+    assert all(s.values.get("prime") == 1.0 for s in comp.last_sent)
 
 
 def test_run_paces_on_the_injected_clock_and_a_clock_jump_is_not_an_overrun(rig):

@@ -29,9 +29,10 @@ take an airspeed through offboard setpoints, so this adapter streams at ``stream
   alone keeps OFFBOARD but is ignored, measured).
 
 Pilot authority: the operator enables control by switching PX4 to OFFBOARD (QGroundControl's
-mode menu, or ``DO_SET_MODE 1 6``). So that the switch is possible, ``prime`` streams a
-position setpoint at the vehicle's own position while the companion waits (PX4 ignores it
-outside OFFBOARD). Leaving OFFBOARD releases the companion at once. ``hold`` hands back:
+mode menu, or ``DO_SET_MODE 1 6``). So that the switch is possible, ``prime`` streams, while
+the companion waits, an attitude + thrust setpoint holding what the aircraft does (PX4
+ignores it outside OFFBOARD; at the switch it changes nothing), and in OFFBOARD without a
+command a position setpoint latched where the vehicle was (PX4 loiters there). Leaving OFFBOARD releases the companion at once. ``hold`` hands back:
 DO_ORBIT at the orbit centre (radius -r: counter-clockwise, as the NMPC flies; fixed-wing PX4
 makes it Hold), then DO_SET_MODE AUTO.LOITER.
 """
@@ -178,12 +179,27 @@ class Px4Adapter:
         self.slew.stop()
 
     def prime(self, state: VehicleState, now_s: float) -> list[Sent]:
-        """While waiting for the operator: a position setpoint where the vehicle is."""
+        """The setpoint stream OFFBOARD needs while the companion does not command.
+
+        Outside OFFBOARD (waiting for the operator's switch): an attitude + thrust setpoint
+        that holds what the aircraft is doing (its measured bank, the pitch for its path
+        angle, speed and bank, the thrust's feed-forward), so the switch changes nothing
+        until the first command. A position setpoint here made PX4 fly to it at the switch:
+        latched while the aircraft flew on, it was up to a loiter circle behind, and PX4
+        turned hard for it (measured in SITL: 54 deg of bank the wrong way, 80 m off the
+        orbit). In OFFBOARD without a command (no track yet, say): a position setpoint
+        latched where the vehicle first was, so PX4 loiters there instead of holding an
+        attitude for as long as the companion waits."""
         self._cmd = None
-        if self._prime_pos is None:
-            self._prime_pos = (state.x_m, state.y_m, state.z_m)
         if now_s - self._last_stream_s < 0.95 * self.stream_period_s:
             return []
+        if not self.in_control(state.mode):
+            self._prime_pos = None  # a later wait in OFFBOARD latches afresh
+            sent = self._hold_attitude(state)  # CommandRefused on a bad state: nothing sent
+            self._last_stream_s = now_s
+            return [sent]
+        if self._prime_pos is None:
+            self._prime_pos = (state.x_m, state.y_m, state.z_m)
         self._last_stream_s = now_s
         try:
             return [self._send_position(self._prime_pos, (0.0, 0.0, 0.0), TYPE_MASK_POS_ONLY, [])]
@@ -191,6 +207,39 @@ class Px4Adapter:
             self._prime_pos = None  # never latch a bad position: the next state is tried
             self.refused += 1
             raise
+
+    def _hold_attitude(self, s: VehicleState) -> Sent:
+        """Attitude + thrust that keep the aircraft's measured bank, path angle and speed."""
+        clamped: list[str] = []
+        try:
+            Envelope.check(airspeed=s.airspeed_m_s, chi=s.chi_rad)
+        except CommandRefused:
+            self.refused += 1
+            raise
+        # an unknown bank or path angle is taken as level (as the bank slew takes it)
+        bank = s.bank_rad if math.isfinite(s.bank_rad) else 0.0
+        gamma = max(-1.2, min(1.2, s.gamma_rad)) if math.isfinite(s.gamma_rad) else 0.0
+        env = self.params.envelope
+        v_wing = max(s.airspeed_m_s, env.airspeed_min_m_s)
+        roll = self.envelope.bank(bank, clamped)
+        pitch = gamma + trim_pitch(self.pitch_trim_rad, self.alpha_lift_rad,
+                                         self.trim_airspeed_m_s, v_wing, roll)
+        if s.airspeed_m_s < env.airspeed_min_m_s:
+            pitch = min(pitch, 0.0)
+            clamped.append("stall_guard")
+        pitch = self.envelope.pitch(pitch, s.airspeed_m_s, clamped)
+        vt, n = self.trim_airspeed_m_s, load_factor(roll)
+        climb = s.airspeed_m_s * math.sin(gamma)
+        thrust = self.thrust_trim + self.thrust_per_m_s * (v_wing - vt) \
+            + self.thrust_per_climb * climb + self.thrust_turn * (n * n - 1.0) * (vt / v_wing) ** 2
+        thrust = 1.0 if "stall_guard" in clamped else min(max(thrust, 0.0), 1.0)
+        yaw = math.radians(course_to_heading_deg(s.chi_rad))
+        Envelope.check(roll=roll, pitch=pitch, yaw=yaw, thrust=thrust)
+        self.port.set_attitude_target(TYPE_MASK_ATTITUDE_THRUST,
+                                      euler_to_quaternion(roll, pitch, yaw), thrust)
+        return Sent("attitude_thrust", {"roll_rad": roll, "pitch_rad": pitch, "thrust": thrust,
+                                        "bank_measured_rad": s.bank_rad, "prime": 1.0},
+                    tuple(clamped))
 
     def command(self, cmd: GuidanceCommand, state: VehicleState, now_s: float,
                 plan_xyz_t: tuple[tuple[float, float, float, float], ...] = ()) -> list[Sent]:
