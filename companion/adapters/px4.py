@@ -228,10 +228,8 @@ class Px4Adapter:
             pitch = min(pitch, 0.0)
             clamped.append("stall_guard")
         pitch = self.envelope.pitch(pitch, s.airspeed_m_s, clamped)
-        vt, n = self.trim_airspeed_m_s, load_factor(roll)
         climb = s.airspeed_m_s * math.sin(gamma)
-        thrust = self.thrust_trim + self.thrust_per_m_s * (v_wing - vt) \
-            + self.thrust_per_climb * climb + self.thrust_turn * (n * n - 1.0) * (vt / v_wing) ** 2
+        thrust = self._thrust_feed_forward(v_wing, climb, load_factor(roll), v_wing)
         thrust = 1.0 if "stall_guard" in clamped else min(max(thrust, 0.0), 1.0)
         yaw = math.radians(course_to_heading_deg(s.chi_rad))
         Envelope.check(roll=roll, pitch=pitch, yaw=yaw, thrust=thrust)
@@ -315,9 +313,7 @@ class Px4Adapter:
                                    self.trim_airspeed_m_s, v_wing, roll) \
             + self.kp_height * z_err + self.ki_height * self._height_integ
         err = v_cmd - s.airspeed_m_s
-        vt = self.trim_airspeed_m_s
-        thrust = self.thrust_trim + self.thrust_per_m_s * (v_cmd - vt) \
-            + self.thrust_per_climb * climb + self.thrust_turn * (n * n - 1.0) * (vt / v_wing) ** 2 \
+        thrust = self._thrust_feed_forward(v_cmd, climb, n, v_wing) \
             + self.kp_speed * err + self.ki_speed * self._speed_integ
         # the speed integral stops growing while the throttle is saturated its way (no wind-up)
         # and only near the commanded speed (a big step is the P term's: no overshoot)
@@ -341,6 +337,12 @@ class Px4Adapter:
         return Sent("attitude_thrust", {"roll_rad": roll, "pitch_rad": pitch, "thrust": thrust,
                                         "airspeed_cmd_m_s": v_cmd,
                                         "bank_measured_rad": s.bank_rad}, tuple(clamped))
+
+    def _thrust_feed_forward(self, v_aim: float, climb: float, n: float, v_wing: float) -> float:
+        """Throttle for this airspeed, climb and the turn's induced drag (load factor n)."""
+        vt = self.trim_airspeed_m_s
+        return self.thrust_trim + self.thrust_per_m_s * (v_aim - vt) \
+            + self.thrust_per_climb * climb + self.thrust_turn * (n * n - 1.0) * (vt / v_wing) ** 2
 
     def _stream_position(self, cmd: GuidanceCommand, now_s: float) -> Sent:
         clamped: list[str] = []
