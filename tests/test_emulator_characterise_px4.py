@@ -40,9 +40,10 @@ def test_px4_path_characterisation_through_the_companion_adapter() -> None:
     assert st["climb"]["settled"] == pytest.approx(5.0, abs=0.8)  # envelope climb_max_m_s
     c = res["conditions"]
     assert c["adapter_refused"] == 0
-    # attitude+thrust setpoints at ~10 Hz over the ~80 s flown, after the priming position stream
+    # attitude+thrust setpoints at ~10 Hz over the ~80 s flown; the priming before OFFBOARD
+    # holds the aircraft's attitude too, so no position setpoint (a point PX4 would turn for)
     assert c["messages_to_vehicle"]["SET_ATTITUDE_TARGET"] > 500
-    assert c["messages_to_vehicle"]["SET_POSITION_TARGET_GLOBAL_INT"] > 0
+    assert c["messages_to_vehicle"].get("SET_POSITION_TARGET_GLOBAL_INT", 0) == 0
 
 
 def test_cli_px4_writes_json_and_a_loadable_params_file(tmp_path: Path) -> None:

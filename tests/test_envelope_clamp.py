@@ -14,6 +14,7 @@ import ast
 import contextlib
 import math
 import struct
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -360,3 +361,7 @@ def test_property_nothing_outside_the_envelope_ever_reaches_the_port(params, seq
         with contextlib.suppress(CommandRefused):
             ad.stream(s, now)
         now += 0.1
+        if parts[0] == "px4":  # the priming hold takes the measured bank and path angle
+            with contextlib.suppress(CommandRefused):
+                ad.prime(replace(s, mode="AUTO.LOITER", bank_rad=tr, gamma_rad=wg), now)
+            now += 0.1

@@ -303,7 +303,9 @@ def test_px4_dead_companion_fails_safe_and_the_new_one_does_not_fight(
     assert new and all(r["state"] == "waiting" and "AUTO.RTL" in " ".join(r["reasons"])
                        for r in new), {(r["state"], *r["reasons"]) for r in new}
     assert not any("cmd" in r for r in new)
-    assert {x["kind"] for r in new for x in r.get("sent", [])} <= {"position_target"}
+    # the priming setpoint only: the aircraft's own attitude held (PX4 ignores it in RTL)
+    assert all(x["kind"] == "attitude_thrust" and x.get("prime") == 1.0
+               for r in new for x in r.get("sent", []))
     rows1 = [r for r in _ticks(run, "uav1") if r["t"] >= ev["kill_sim_s"] + 2 * cp.tick_s]
     assert rows1 and all(r["state"] == "degraded" and "pair_missing" in r["reasons"]
                          and "cmd" in r for r in rows1)
