@@ -32,7 +32,8 @@ Pilot authority: the operator enables control by switching PX4 to OFFBOARD (QGro
 mode menu, or ``DO_SET_MODE 1 6``). So that the switch is possible, ``prime`` streams, while
 the companion waits, an attitude + thrust setpoint holding what the aircraft does (PX4
 ignores it outside OFFBOARD; at the switch it changes nothing), and in OFFBOARD without a
-command a position setpoint latched where the vehicle was (PX4 loiters there). Leaving OFFBOARD releases the companion at once. ``hold`` hands back:
+command a position setpoint latched where the vehicle was (PX4 loiters there). Leaving
+OFFBOARD releases the companion at once. ``hold`` hands back:
 DO_ORBIT at the orbit centre (radius -r: counter-clockwise, as the NMPC flies; fixed-wing PX4
 makes it Hold), then DO_SET_MODE AUTO.LOITER.
 """
@@ -186,8 +187,8 @@ class Px4Adapter:
         angle, speed and bank, the thrust's feed-forward), so the switch changes nothing
         until the first command. A position setpoint here made PX4 fly to it at the switch:
         latched while the aircraft flew on, it was up to a loiter circle behind, and PX4
-        turned hard for it (measured in SITL: 54 deg of bank the wrong way, 80 m off the
-        orbit). In OFFBOARD without a command (no track yet, say): a position setpoint
+        turned hard for it (measured in SITL: 54 deg of bank the wrong way, about 75 m off
+        the orbit when the convoy started). In OFFBOARD without a command (no track yet, say): a position setpoint
         latched where the vehicle first was, so PX4 loiters there instead of holding an
         attitude for as long as the companion waits."""
         self._cmd = None
@@ -223,7 +224,7 @@ class Px4Adapter:
         v_wing = max(s.airspeed_m_s, env.airspeed_min_m_s)
         roll = self.envelope.bank(bank, clamped)
         pitch = gamma + trim_pitch(self.pitch_trim_rad, self.alpha_lift_rad,
-                                         self.trim_airspeed_m_s, v_wing, roll)
+                                   self.trim_airspeed_m_s, v_wing, roll)
         if s.airspeed_m_s < env.airspeed_min_m_s:
             pitch = min(pitch, 0.0)
             clamped.append("stall_guard")
