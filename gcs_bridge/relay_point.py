@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from companion import messages as m
 from companion.guidance import NoFlyZone
+from companion.no_fly import NAME_MAX
 from companion.params import Params
 from gcs_bridge.routes import Route
 
@@ -40,6 +41,7 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 RELAY_SCHEMA = "convoy-relay/relay-point"
 RELAY_VERSION = 1
+ZONE_NAME_MAX = NAME_MAX + 4  # a zone's name, "gcs:"-prefixed when it is the GCS's
 
 #: visible(umap, source_xyz (3,), points (N, 3), r_com_max_m) -> bool (N,)
 VisibleFn = Callable[[Any, FloatArray, FloatArray, float], BoolArray]
@@ -67,6 +69,10 @@ class RelayPoint:
     lat_deg: float | None = None
     lon_deg: float | None = None
     alt_amsl_m: float | None = None
+    # with --gcs-no-fly: the GCS zone set the circle was last checked against (0: none), and
+    # the zone it is known to cross while no circle clear of the zones is found ("": none)
+    zones_seq: int = 0
+    zone_conflict: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -104,10 +110,18 @@ def decode_relay_point(payload: bytes | str) -> RelayPoint:
     if not 0.0 <= cov <= 1.0 or radius <= 0:
         raise RelayPointError("relay point coverage must be in [0, 1] and radius positive")
     route = obj.get("route", "")
+    seq = obj.get("zones_seq", 0)
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**53:
+        raise RelayPointError("relay point 'zones_seq' must be a whole number >= 0")
+    conflict = obj.get("zone_conflict", "")
+    if not isinstance(conflict, str) or len(conflict) > ZONE_NAME_MAX:
+        raise RelayPointError(f"relay point 'zone_conflict' must be a zone name of at most "
+                              f"{ZONE_NAME_MAX} characters")
     return RelayPoint(float(num("x_m") or 0.0), float(num("y_m") or 0.0), float(num("height_m") or 0.0),
                       radius, cov, (float(g[0]), float(g[1]), float(g[2])),
                       route if isinstance(route, str) else "",
-                      num("lat_deg", True), num("lon_deg", True), num("alt_amsl_m", True))
+                      num("lat_deg", True), num("lon_deg", True), num("alt_amsl_m", True),
+                      seq, conflict)
 
 
 # --- the followers' orbits -----------------------------------------------------------------

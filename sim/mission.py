@@ -94,11 +94,37 @@ class MissionRun:
     tlogs: dict[str, Path] = field(default_factory=dict)
     monitor_url: str = ""
     relay_point: dict[str, Any] | None = None
+    relay_moves: int = 0  # points the relay UAV was sent to (the first, then each move)
     statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
     wall_s: float = 0.0
     sim_rate: float = 0.0
     summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
     faults: dict[str, Any] = field(default_factory=dict)  # FaultRunner.record()
+
+
+class RelayPointFile:
+    """``relay-gcs relay-point --out``: the point it computed, and each one it moved to for a
+    GCS zone set (the file is replaced whole). ``poll`` returns a point once, when it is new."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._seen: tuple[float, float, float, float] | None = None
+        self._stamp: tuple[int, int] | None = None
+
+    def poll(self) -> dict[str, Any] | None:
+        try:
+            st = self.path.stat()
+            if (st.st_mtime_ns, st.st_size) == self._stamp:
+                return None
+            self._stamp = (st.st_mtime_ns, st.st_size)
+            rp = json.loads(self.path.read_text())["relay_point"]
+            key = (float(rp["x_m"]), float(rp["y_m"]), float(rp["height_m"]), float(rp["radius_m"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            return None  # not written yet, or a bad file: the relay UAV stays where it is
+        if not all(math.isfinite(v) for v in key) or key == self._seen:
+            return None
+        self._seen = key
+        return cast(dict[str, Any], rp)
 
 
 class Hub:
@@ -311,6 +337,7 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
     gx, gy, gz = cfg.gcs_xyz
     zc = ["--zenoh-mode", "client", "--connect"]
     relay_json = out / "relay_point.json"
+    relay_file = RelayPointFile(relay_json)
     truth_path = logs_dir / "truth.jsonl"
     truth = TruthTail(truth_path, route, umap, params.feasible.r_com_max_m,
                       params.feasible.convoy_antenna_height_m, params.nmpc.ts_s,
@@ -328,7 +355,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 rp_child = kids.start("relay-point", [
                     *script("relay-gcs"), "relay-point", "--gcs", f"{gx},{gy},{gz}",
                     *route_args(cfg.case), "--params", str(params_path), "--no-chain",
-                    "--out", str(relay_json), "--publish", *zone_args, *zc], critical=False)
+                    "--out", str(relay_json), "--publish",
+                    *(["--gcs-no-fly"] if via_gcs else zone_args), *zc], critical=False)
             # 3. the world
             # the following UAVs are set up as `relay-companion preflight` demands of a real
             # autopilot: a bank limit above the envelope's (ArduPlane's default is 45 deg)
@@ -463,14 +491,14 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 if (cfg.monitor_shot is not None and shot is None and run.monitor_url
                         and hub.sim_t >= shot_at):
                     shot = _start_shot(cfg, run.monitor_url)
-                if cfg.relay and run.relay_point is None and relay_json.is_file():
-                    with contextlib.suppress(ValueError, OSError, KeyError):
-                        rp = json.loads(relay_json.read_text())["relay_point"]
-                        by_name[RELAY[0]].reposition(origin, float(rp["x_m"]), float(rp["y_m"]),
-                                                     float(rp["height_m"]), float(rp["radius_m"]))
-                        run.relay_point = rp
-                        _say(cfg, f"relay UAV -> ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
-                                  f"{rp['height_m']:.0f} m")
+                rp = relay_file.poll() if cfg.relay else None
+                if rp is not None:  # the first point, or one moved off a GCS zone set
+                    by_name[RELAY[0]].reposition(origin, float(rp["x_m"]), float(rp["y_m"]),
+                                                 float(rp["height_m"]), float(rp["radius_m"]))
+                    run.relay_point = rp
+                    run.relay_moves += 1
+                    _say(cfg, f"relay UAV -> ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
+                              f"{rp['height_m']:.0f} m")
                 if cfg.relay and time.monotonic() - last_relay >= 0.5:
                     last_relay = time.monotonic()
                     relay_seq += 1
@@ -521,7 +549,8 @@ def save_run(run: MissionRun) -> None:
            "logs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.logs.items()},
            "tlogs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.tlogs.items()},
            "monitor_url": run.monitor_url,
-           "relay_point": run.relay_point, "statuses": run.statuses, "wall_s": run.wall_s,
+           "relay_point": run.relay_point, "relay_moves": run.relay_moves,
+           "statuses": run.statuses, "wall_s": run.wall_s,
            "sim_rate": run.sim_rate, "summaries": run.summaries, "faults": run.faults}
     (cfg.out_dir / "run.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
@@ -559,7 +588,8 @@ def load_run(out_dir: Path) -> MissionRun:
                       logs={k: out_dir / v for k, v in doc["logs"].items()},
                       tlogs={k: out_dir / v for k, v in doc["tlogs"].items()},
                       monitor_url=doc.get("monitor_url", ""),
-                      relay_point=doc.get("relay_point"), statuses=doc.get("statuses", {}),
+                      relay_point=doc.get("relay_point"), relay_moves=int(doc.get("relay_moves", 0)),
+                      statuses=doc.get("statuses", {}),
                       wall_s=float(doc.get("wall_s", 0.0)),
                       sim_rate=float(doc.get("sim_rate", 0.0)),
                       summaries=doc.get("summaries", {}), faults=doc.get("faults", {}))

@@ -231,8 +231,11 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"{summ.get('transitions', {})}")
     if doc.get("relay_point"):
         rp = doc["relay_point"]
+        moved = int(doc.get("relay_moves", 1)) - 1
         lines.append(f"- relay UAV loiter point ({rp['x_m']:.0f}, {rp['y_m']:.0f}) m at "
-                     f"{rp['height_m']:.0f} m, radius {rp['radius_m']:.0f} m")
+                     f"{rp['height_m']:.0f} m, radius {rp['radius_m']:.0f} m"
+                     + (f" (moved {moved} time(s) off the GCS's no-fly zones; the last point"
+                        f" shown)" if moved > 0 else ""))
     tve = doc["metrics"].get("table_vs_exact") or {}
     if tve.get("height_m_mean") is not None:
         lines.append(f"- the orbit table the companions flew differs from the exact orbits by "
@@ -314,6 +317,7 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         "metrics": metrics,
         "companions": run.summaries,
         "relay_point": run.relay_point,
+        "relay_moves": run.relay_moves,
         "files": files,
         "notes": notes,
     }
@@ -353,6 +357,7 @@ def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:
     files.update({f"tlog {k}": str(p.relative_to(out)) for k, p in run.tlogs.items()})
     doc = {"run": _run_doc(run), "metrics": {"out_of_comm": [*per, both]},
            "missing": why, "companions": run.summaries, "relay_point": run.relay_point,
+           "relay_moves": run.relay_moves,
            "files": files}
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc) + f"\nNot in this report: {why}\n")

@@ -145,6 +145,13 @@ def test_page_draws_buildings_and_follows_zenoh(browser):
         assert chain in ("connected", "broken")
         page.wait_for_function(f"document.getElementById('chain').innerText.toLowerCase() === '{chain}'",
                                timeout=5000)
+        # a relay point published on that zone, by a publisher that has not seen the GCS set
+        from gcs_bridge.relay_point import RelayPoint, encode_relay_point, key_relay_point
+        rp = RelayPoint(330.0, 250.0, 60.0, 45.0, 0.8, gcs, "test")
+        _put_until(uav_s, key_relay_point(mission), encode_relay_point(rp), page,
+                   "document.getElementById('relay').innerText.includes('loiter (330, 250)')")
+        relay = page.inner_text("#relay")
+        assert "CIRCLE CROSSES NO-FLY gcs:school" in relay and "NOT CHECKED AGAINST GCS SET 1" in relay
 
         # the companion degrades; a malformed status is counted, not shown
         uav_s.put(m.key_status(mission, "u1"), b"{garbage")

@@ -6,20 +6,17 @@ Examples::
     relay-gcs relay-point --gcs 20,30,10 --case case1
     relay-gcs relay-point --gcs 20,30,10 --route drive.csv --out relay.json \\
         --publish --connect tcp/127.0.0.1:7447
+    relay-gcs relay-point --gcs 20,30,10 --case case1 --publish --gcs-no-fly \\
+        --connect tcp/127.0.0.1:7447      # moves the circle off zones the GCS adds
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import threading
 import time
-from pathlib import Path
 
-import numpy as np
-
-from companion.no_fly import load_no_fly
+from companion.no_fly import NoFlyZones, load_no_fly
 from companion.params import ParamsError, default_params_path, load_params
 from companion.zenoh_session import (
     ZenohConfigError,
@@ -28,16 +25,8 @@ from companion.zenoh_session import (
     options_from_args,
 )
 from gcs_bridge.commands.monitor_cmd import parse_xyz
-from gcs_bridge.relay_point import (
-    RelayPoint,
-    RelayPointError,
-    RelaySearch,
-    chain_connectivity,
-    encode_relay_point,
-    find_relay_point,
-    follower_orbits,
-    key_relay_point,
-)
+from gcs_bridge.relay_point import RelayPointError, RelaySearch, follower_orbits, key_relay_point
+from gcs_bridge.relay_publish import RelayPublisher, Search, write_out
 from gcs_bridge.routes import DEFAULT_CONVOY_SPEED_M_S, RouteError, builtin_route, load_route
 
 
@@ -62,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publish", action="store_true", help="publish it on Zenoh <mission>/relay/point (1 Hz, also answers queries)")
     p.add_argument("--count", type=int, default=None, help="with --publish: stop after this many messages")
     p.add_argument("--period", type=float, default=1.0, help="with --publish: seconds between messages")
+    p.add_argument("--gcs-no-fly", action="store_true",
+                   help="with --publish: take the GCS's zone sets (relay-gcs no-fly) on top of "
+                        "--no-fly, and move the loiter circle when a set puts a zone on it")
     add_zenoh_arguments(p)
 
 
@@ -77,11 +69,14 @@ def run(args: argparse.Namespace) -> int:
         params = load_params(args.params or default_params_path())
         gcs = parse_xyz(args.gcs, "--gcs")
         route = load_route(args.route, speed_m_s=args.speed) if args.route else builtin_route(args.case)
-        for name in ("step", "grid", "height_step"):
+        for name in ("step", "grid", "height_step", "period"):
             if not getattr(args, name) > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive")
+        if args.gcs_no_fly and not args.publish:
+            raise ValueError("--gcs-no-fly needs --publish (it follows the sets while publishing)")
         umap = load_map(args.map) if args.map else load_default_map()
-        zones = load_no_fly(args.no_fly, umap.origin).zones if args.no_fly else ()
+        board = (load_no_fly(args.no_fly, umap.origin) if args.no_fly
+                 else NoFlyZones("", (), ()))
         mission = args.mission or params.mission.name
         key = key_relay_point(mission)
     except (ParamsError, RouteError, MapError, ValueError) as exc:  # (NoFlyError too)
@@ -91,60 +86,36 @@ def run(args: argparse.Namespace) -> int:
           f"({gcs[0]:.0f}, {gcs[1]:.0f}, {gcs[2]:.0f}); computing the followers' orbits ...", flush=True)
     orbits = follower_orbits(umap, route, params, args.step)
     print(f"  {int(orbits.ok.sum())}/{len(orbits.ok)} samples have a feasible orbit; searching ...", flush=True)
-    search = RelaySearch(grid_step_m=args.grid, height_step_m=args.height_step, radius_m=args.radius)
+    search = Search(umap, gcs, orbits, params,
+                    RelaySearch(grid_step_m=args.grid, height_step_m=args.height_step,
+                                radius_m=args.radius), route.name, chain=not args.no_chain)
     try:
-        rp = find_relay_point(umap, gcs, orbits, params, search, route_name=route.name,
-                              no_fly=zones)
+        found = search.locate(board.zones)
     except RelayPointError as exc:
         print(f"relay-gcs relay-point: no relay point: {exc}", file=sys.stderr)
         return 1
-    if umap.origin is not None:
-        lat, lon, alt = umap.origin.to_geodetic(np.array([rp.x_m, rp.y_m, rp.height_m]))
-        rp = RelayPoint(rp.x_m, rp.y_m, rp.height_m, rp.radius_m, rp.coverage, rp.gcs_xyz, rp.route,
-                        float(lat), float(lon), float(alt))
-    print(f"relay loiter point: ({rp.x_m:.0f}, {rp.y_m:.0f}) m at {rp.height_m:.0f} m, radius "
-          f"{rp.radius_m:.0f} m; GCS-relay-follower links hold for {100 * rp.coverage:.1f}% of "
-          f"(time, phase) samples [{time.monotonic() - t0:.1f} s]")
+    rp = found.point
+    print(f"relay loiter point: {found.describe()} [{time.monotonic() - t0:.1f} s]")
     if rp.lat_deg is not None:
         print(f"  WGS84 {rp.lat_deg:.7f}, {rp.lon_deg:.7f}, {rp.alt_amsl_m:.1f} m AMSL "
               f"(MAV_CMD_DO_REPOSITION / a loiter waypoint with radius {rp.radius_m:.0f} m)")
-    doc: dict[str, object] = {"relay_point": rp.as_dict()}
-    if not args.no_chain:
-        stats = chain_connectivity(umap, gcs, orbits, params, rp)
-        doc["chain"] = stats.as_dict()
+    if found.chain is not None:
+        stats = found.chain
         print(f"whole chain GCS-...-convoy connected (ideal flight, {stats.samples} samples): "
               f"with this relay {100 * stats.connected_with_relay:.1f}%, with the paper's midpoint "
               f"relay {100 * stats.connected_midpoint_relay:.1f}%, without a relay "
               f"{100 * stats.connected_direct:.1f}% (followers see the convoy "
               f"{100 * stats.followers_see_convoy:.1f}%)")
     if args.out:
-        Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
+        write_out(args.out, found)
         print(f"wrote {args.out}")
     if args.publish:
-        return _publish(args, key, rp)
-    return 0
-
-
-def _publish(args: argparse.Namespace, key: str, rp: RelayPoint) -> int:
-    payload = encode_relay_point(rp)
-    try:
-        session_cm = open_session(options_from_args(args))
-    except ZenohConfigError as exc:
-        return _err(str(exc))
-    with session_cm as session:
-        qbl = session.declare_queryable(key, lambda q: q.reply(key, payload))
-        print(f"publishing on {key} every {args.period:g} s; Ctrl-C stops", flush=True)
-        stop = threading.Event()
-        sent = 0
         try:
-            while not stop.is_set():
-                session.put(key, payload)
-                sent += 1
-                if args.count is not None and sent >= args.count:
-                    break
-                stop.wait(args.period)
-        except KeyboardInterrupt:
-            print("relay-gcs relay-point: interrupted", file=sys.stderr)
-        finally:
-            qbl.undeclare()  # type: ignore[no-untyped-call]
+            session_cm = open_session(options_from_args(args))
+        except ZenohConfigError as exc:
+            return _err(str(exc))
+        pub = RelayPublisher(key, mission, found, search, board, args.out,
+                             follow_gcs=args.gcs_no_fly)
+        with session_cm as session:
+            pub.run(session, period_s=args.period, count=args.count)
     return 0

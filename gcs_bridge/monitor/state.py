@@ -322,7 +322,8 @@ class MonitorState:
                         "position": list(self.gcs_xyz) if self.gcs_xyz else None,
                         "r_com_max_m": self.r_com_max_m},
                 "relay_point": None if self.relay_point is None else
-                {**self.relay_point, "age_s": rage, "stale": rage is None or rage > 10 * self.stale_s},
+                {**self.relay_point, "age_s": rage, "stale": rage is None or rage > 10 * self.stale_s,
+                 **self._relay_zones(zones, gcs_seq)},
                 "chain": chain,
                 "no_fly": [{"name": n, "x_m": z.centre_x_m, "y_m": z.centre_y_m,
                             "radius_m": z.radius_m}
@@ -330,6 +331,18 @@ class MonitorState:
                 "no_fly_gcs_seq": gcs_seq,
                 "bad": dict(self.bad), "received": dict(self.received),
             }
+
+    def _relay_zones(self, zones: NoFlyZones, gcs_seq: int | None) -> dict[str, Any]:
+        """The relay circle against the zones drawn: the zone it crosses (as given, not grown:
+        its autopilot flies the circle itself), and whether its publisher has not checked it
+        against the GCS's newest set (``relay-gcs relay-point`` without ``--gcs-no-fly``)."""
+        from gcs_bridge.relay_follow import circle_clearance
+
+        rp = self.relay_point
+        assert rp is not None
+        c = circle_clearance(float(rp["x_m"]), float(rp["y_m"]), float(rp["radius_m"]), zones)
+        return {"crosses_no_fly": c.zone if c.clearance_m < 0 else None,
+                "zones_behind": gcs_seq is not None and int(rp.get("zones_seq", 0)) < gcs_seq}
 
     def snapshot_json(self) -> bytes:
         return json.dumps(self.snapshot(), allow_nan=False, default=_jsonable).encode("utf-8")

@@ -265,7 +265,10 @@
     document.getElementById("relay").innerHTML = rp
       ? "loiter (" + rp.x_m.toFixed(0) + ", " + rp.y_m.toFixed(0) + ") at " + rp.height_m.toFixed(0) + " m, r " +
         rp.radius_m.toFixed(0) + " m &middot; chain covered " + (100 * rp.coverage).toFixed(0) + "% of the route" +
-        (rp.stale ? ' <span class="tag stale">STALE</span>' : "")
+        (rp.stale ? ' <span class="tag stale">STALE</span>' : "") +
+        (rp.crosses_no_fly ? ' <span class="no">CIRCLE CROSSES NO-FLY ' + esc(rp.crosses_no_fly) + "</span>" : "") +
+        (rp.zone_conflict && !rp.crosses_no_fly ? ' <span class="no">WITHIN THE MARGIN OF ' + esc(rp.zone_conflict) + "</span>" : "") +
+        (rp.zones_behind ? ' <span class="no">NOT CHECKED AGAINST GCS SET ' + s.no_fly_gcs_seq + "</span>" : "")
       : "no relay point published";
     const bad = Object.entries(s.bad).map(([k, v]) => k + "=" + v).join(", ");
     const rx = Object.entries(s.received).map(([k, v]) => k + "=" + v).join(", ");
