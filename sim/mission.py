@@ -44,6 +44,8 @@ from sim.mission_faults import FaultError, FaultRunner, KillRestart, check_sched
 from sim.mission_link import OperatorLink
 from sim.mission_procs import Children, MissionError, free_port, log_match, script, wait_for
 from sim.mission_truth import TruthTail
+from sim.mission_zones import ZoneSchedule
+from sim.mission_zones import check_schedule as check_zone_schedule
 
 FOLLOWERS = (("uav1", 1), ("uav2", 2))
 RELAY = ("relay", 3)
@@ -79,6 +81,8 @@ class MissionConfig:
     # how the zones reach the companions: "file" (their --no-fly) or "gcs" (relay-gcs no-fly
     # publishes the file, the companions run with --gcs-no-fly, the monitor draws what it gets)
     no_fly_via: str = "file"
+    # with no_fly_via "gcs": (route s, zone file) -- the GCS's file becomes that file then
+    no_fly_at: tuple[tuple[float, str], ...] = ()
 
 
 @dataclass(slots=True)
@@ -95,6 +99,8 @@ class MissionRun:
     monitor_url: str = ""
     relay_point: dict[str, Any] | None = None
     relay_moves: int = 0  # points the relay UAV was sent to (the first, then each move)
+    # (route s, logs/FILE): the GCS zone files in force from then on (--no-fly-via gcs)
+    zone_schedule: list[tuple[float, str]] = field(default_factory=list)
     statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
     wall_s: float = 0.0
     sim_rate: float = 0.0
@@ -332,6 +338,15 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
         kept.write_bytes(cfg.no_fly_path.read_bytes())
         zone_args = ["--no-fly", str(kept)]
     via_gcs = cfg.no_fly_path is not None and cfg.no_fly_via == "gcs"
+    if cfg.no_fly_at and not via_gcs:
+        raise MissionError("--no-fly-at needs --no-fly FILE --no-fly-via gcs (the zones change "
+                           "at the GCS)")
+    try:
+        check_zone_schedule(cfg.no_fly_at, origin, dur)
+    except ValueError as exc:
+        raise MissionError(str(exc)) from None
+    zone_plan = (ZoneSchedule.start(logs_dir, cast(Path, cfg.no_fly_path), cfg.no_fly_at)
+                 if via_gcs else None)
     companion_zones = ["--gcs-no-fly"] if via_gcs else zone_args
     mission = params.mission.name
     gx, gy, gz = cfg.gcs_xyz
@@ -405,9 +420,9 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
             kids.start("convoy", [*script("relay-gcs"), "convoy", *route_args(cfg.case),
                                   "--time", "sim", "--start-s", f"{t0:.3f}", "--params",
                                   str(params_path), "--hold", *zc])
-            if via_gcs:  # the operator's zone file, published by the GCS
-                kids.start("no-fly", [*script("relay-gcs"), "no-fly", zone_args[1], "--params",
-                                      str(params_path), "--quiet", *zc])
+            if zone_plan is not None:  # the operator's zone file, published by the GCS
+                kids.start("no-fly", [*script("relay-gcs"), "no-fly", str(zone_plan.published),
+                                      "--params", str(params_path), "--quiet", *zc])
             # 6. companions
             for (name, sysid), (pair, _) in zip(FOLLOWERS, reversed(FOLLOWERS)):
                 log = logs_dir / f"{name}-ticks.jsonl"
@@ -491,6 +506,9 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 if (cfg.monitor_shot is not None and shot is None and run.monitor_url
                         and hub.sim_t >= shot_at):
                     shot = _start_shot(cfg, run.monitor_url)
+                if zone_plan is not None:
+                    for line in zone_plan.poll(hub.sim_t - t0):
+                        _say(cfg, line)
                 rp = relay_file.poll() if cfg.relay else None
                 if rp is not None:  # the first point, or one moved off a GCS zone set
                     by_name[RELAY[0]].reposition(origin, float(rp["x_m"]), float(rp["y_m"]),
@@ -509,6 +527,8 @@ def run_mission(cfg: MissionConfig, on_ready: Callable[[MissionRun], None] | Non
                 time.sleep(0.05)
             run.sim_rate = (hub.sim_t - sim_run0) / max(time.monotonic() - wall_run0, 1e-6)
             run.faults = faults.record()
+            if zone_plan is not None:
+                run.zone_schedule = list(zone_plan.applied)
             if shot is not None and shot is not False:
                 shot.join()
                 if shot.error:
@@ -550,6 +570,7 @@ def save_run(run: MissionRun) -> None:
            "tlogs": {k: str(v.relative_to(cfg.out_dir)) for k, v in run.tlogs.items()},
            "monitor_url": run.monitor_url,
            "relay_point": run.relay_point, "relay_moves": run.relay_moves,
+           "zone_schedule": run.zone_schedule,
            "statuses": run.statuses, "wall_s": run.wall_s,
            "sim_rate": run.sim_rate, "summaries": run.summaries, "faults": run.faults}
     (cfg.out_dir / "run.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
@@ -572,6 +593,7 @@ def load_run(out_dir: Path) -> MissionRun:
     c["extra_companion_args"] = tuple(c.get("extra_companion_args", ()))
     c["overrides"] = tuple(c.get("overrides", ()))
     c["faults"] = tuple(parse_fault(f) for f in c.get("faults", ()))
+    c["no_fly_at"] = tuple((float(t), str(f)) for t, f in c.get("no_fly_at", ()))
     cfg = MissionConfig(**c)
     from companion.params import default_params_path
 
@@ -589,6 +611,7 @@ def load_run(out_dir: Path) -> MissionRun:
                       tlogs={k: out_dir / v for k, v in doc["tlogs"].items()},
                       monitor_url=doc.get("monitor_url", ""),
                       relay_point=doc.get("relay_point"), relay_moves=int(doc.get("relay_moves", 0)),
+                      zone_schedule=[(float(t), str(f)) for t, f in doc.get("zone_schedule", [])],
                       statuses=doc.get("statuses", {}),
                       wall_s=float(doc.get("wall_s", 0.0)),
                       sim_rate=float(doc.get("sim_rate", 0.0)),

@@ -244,8 +244,16 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"{tve['orbit_distance_vs_table_m']:.2f} m (orbit distance) and "
                      f"{tve['height_vs_table_m']:.2f} m (height)")
     nf = doc["metrics"].get("no_fly_min_clearance_m")
+    segs = doc["metrics"].get("no_fly_segments")
+    if segs:
+        parts = [f"{g['from_s']:.1f}-{g['to_s']:.1f} s {g['zones']} zone(s)"
+                 + (f", clearance {g['min_clearance_m']:.2f} m" if g["min_clearance_m"] is not None
+                    else "") for g in segs]
+        lines.append(f"- no-fly zones changed in flight (`logs/no_fly*.toml`, each scored from "
+                     f"the time it was in force): {'; '.join(parts)}")
     if nf is not None:
-        lines.append(f"- no-fly zones (`logs/no_fly.toml`): smallest horizontal clearance of "
+        src = "the zones in force" if segs else "`logs/no_fly.toml`"
+        lines.append(f"- no-fly zones ({src}): smallest horizontal clearance of "
                      f"either UAV {nf:.2f} m ({'never entered' if nf >= 0 else 'ENTERED'})")
     if doc["metrics"].get("out_of_comm_causes"):
         lines.append(importlib.import_module("sim.diagnose").markdown_line(
@@ -280,7 +288,13 @@ def write_report(run: MissionRun, plots: bool = True) -> dict[str, Any]:
         dh = np.abs(lk.height_m - result.orbit_height_m)
     metrics = table2(result, run, umap)
     zones = mission_zones(run, umap)
-    if zones:
+    if len(run.zone_schedule) > 1:  # the GCS's zones changed in flight: each from its time
+        segs = no_fly_segments(result, run, umap)
+        metrics["no_fly_segments"] = segs
+        scored = [g["min_clearance_m"] for g in segs if g["min_clearance_m"] is not None]
+        metrics["no_fly_min_clearance_m"] = min(scored) if scored else None
+        zones = tuple(dict.fromkeys(z for g in segs for z in g.pop("_zones")))
+    elif zones:
         metrics["no_fly_min_clearance_m"] = sc.no_fly_clearance(result, zones)
     metrics["chain"] = chain_figures(run, umap)
     ok = np.isfinite(d) & np.isfinite(dh)
@@ -362,6 +376,26 @@ def write_minimal_report(run: MissionRun, why: str) -> dict[str, Any]:
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc) + f"\nNot in this report: {why}\n")
     return doc
+
+
+def no_fly_segments(result: SimResult, run: MissionRun, umap: Any) -> list[dict[str, Any]]:
+    """Per GCS zone file of the mission (``--no-fly-at``): from when to when it was in
+    force, its zones, and the smallest clearance of either UAV from them over those samples
+    (``_zones``: the zones themselves, for the plots)."""
+    from sim.mission_zones import zone_segments
+
+    end = float(result.t_s[-1]) + 1e-6 if result.t_s.size else 0.0
+    out = []
+    for t0, t1, zs in zone_segments(run.config.out_dir, run.zone_schedule, umap.origin, end):
+        sel = (result.t_s >= t0) & (result.t_s < t1)
+        clear = None
+        if zs and sel.any():
+            clear = float(min(np.min(np.hypot(result.fine_xyz_m[:, sel, 0] - z.centre_x_m,
+                                              result.fine_xyz_m[:, sel, 1] - z.centre_y_m)
+                                     - z.radius_m) for z in zs))
+        out.append({"from_s": t0, "to_s": min(t1, end), "zones": len(zs),
+                    "min_clearance_m": clear, "_zones": zs})
+    return out
 
 
 def mission_zones(run: MissionRun, umap: Any) -> tuple[Any, ...]:

@@ -87,3 +87,60 @@ def test_the_uavs_fly_around_a_zone_across_their_orbit(flown: MissionRun) -> Non
     assert doc["metrics"]["no_fly_min_clearance_m"] == pytest.approx(closest, abs=1.0)
     assert "never entered" in (run.config.out_dir / "report.md").read_text()
     assert np.isfinite(doc["metrics"]["orbit_distance_m"])
+
+
+@pytest.fixture(scope="module")
+def zone_in_flight(tmp_path_factory: pytest.TempPathFactory) -> MissionRun:
+    """The Fig. 8 zone appears at route time 8 s (the GCS's file was empty until then), with
+    the relay UAV flying: the relay point's circle, best without zones, crosses it."""
+    base = tmp_path_factory.mktemp("nofly-at")
+    table = route_area_table(base / "case1-area.tbl", "case1", DURATION_S)
+    empty = base / "empty.toml"
+    empty.write_text("")
+    cfg = MissionConfig(case="case1", guidance="nmpc", personality="ardupilot",
+                        table_path=table, out_dir=base / "run", duration_s=DURATION_S,
+                        speedup=4.0, relay=True, monitor=False, progress=False,
+                        no_fly_path=empty, no_fly_via="gcs", no_fly_at=((8.0, str(ZONES)),))
+    return run_mission(cfg)
+
+
+def test_a_zone_added_in_flight_is_kept_out_of_and_moves_the_relay(zone_in_flight: MissionRun) -> None:
+    from gcs_bridge.relay_follow import circle_clearance
+    from gcs_bridge.urban import load_default_map
+    from sim.report import write_report
+
+    run = zone_in_flight
+    umap = load_default_map()
+    zones = load_no_fly(ZONES, umap.origin)
+    (zone,) = zones.zones
+    logs = run.config.out_dir / "logs"
+    assert [t for t, _ in run.zone_schedule] == [0.0, pytest.approx(8.0, abs=0.5)]
+    for name, _sid in FOLLOWERS:
+        log = (logs / f"companion-{name}.log").read_text()
+        assert "no-fly zones now GCS set 1: none" in log
+        assert "no-fly zones now GCS set 2: gcs:fig8: (275, 155) m, r 20 m" in log
+        assert "inside no-fly zone" not in log
+    # the relay point moved off the zone, and the relay UAV was sent to both points
+    rp_log = (logs / "relay-point.log").read_text()
+    assert "crosses zone gcs:fig8" in rp_log and "moved for GCS set 2" in rp_log
+    assert run.relay_moves == 2 and run.relay_point is not None
+    rp = run.relay_point
+    margin = run.params.companion.no_fly_margin_m
+    assert circle_clearance(rp["x_m"], rp["y_m"], rp["radius_m"], zones).clearance_m >= margin
+    # the truth: from the moment the zone is in force, neither UAV is inside it, though the
+    # orbit crosses it on many ticks
+    s = run.truth.samples
+    t = np.asarray(s.t_s)
+    after = t >= run.zone_schedule[1][0]
+    clear = {sid: float(np.min(np.hypot(np.asarray(s.uav[sid])[after, 0] - zone.centre_x_m,
+                                        np.asarray(s.uav[sid])[after, 1] - zone.centre_y_m))
+                        - zone.radius_m) for _, sid in FOLLOWERS}
+    print(f"NO-FLY IN FLIGHT: smallest clearance per UAV after {run.zone_schedule[1][0]:.1f} s "
+          f"{clear}; relay point {rp['x_m']:.0f},{rp['y_m']:.0f}")
+    assert min(clear.values()) >= 0.0, clear
+    doc = write_report(run, plots=False)
+    segs = doc["metrics"]["no_fly_segments"]
+    assert [g["zones"] for g in segs] == [0, 1] and segs[0]["min_clearance_m"] is None
+    assert doc["metrics"]["no_fly_min_clearance_m"] == pytest.approx(min(clear.values()), abs=1.0)
+    md = (run.config.out_dir / "report.md").read_text()
+    assert "no-fly zones changed in flight" in md and "moved 1 time(s)" in md

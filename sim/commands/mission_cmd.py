@@ -143,6 +143,19 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-fly-via", choices=["file", "gcs"], default="file",
                    help="how the zones reach the companions: their --no-fly file (default) or "
                         "published by relay-gcs no-fly to companions run with --gcs-no-fly")
+    p.add_argument("--no-fly-at", action="append", default=[], type=_no_fly_at, metavar="T:FILE",
+                   dest="no_fly_at",
+                   help="with --no-fly-via gcs: at route time T s the GCS's zone file becomes "
+                        "FILE (a zone appears or is lifted in flight); repeatable")
+
+
+def _no_fly_at(text: str) -> tuple[float, str]:
+    from sim.mission_zones import parse_no_fly_at
+
+    try:
+        return parse_no_fly_at(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -182,7 +195,8 @@ def config_from(args: argparse.Namespace, case: str, guidance: str, out: Path,
         monitor_shot=Path(args.monitor_shot) if args.monitor_shot else None,
         overrides=tuple(args.overrides), faults=tuple(getattr(args, "faults", ())),
         no_fly_path=Path(args.no_fly) if getattr(args, "no_fly", None) else None,
-        no_fly_via=getattr(args, "no_fly_via", "file"))
+        no_fly_via=getattr(args, "no_fly_via", "file"),
+        no_fly_at=tuple(getattr(args, "no_fly_at", ())))
 
 
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -256,11 +270,18 @@ def check_zones(args: argparse.Namespace) -> None:
     if getattr(args, "no_fly_via", "file") == "gcs" and not getattr(args, "no_fly", None):
         raise ValueError("--no-fly-via gcs needs --no-fly FILE (the zone file relay-gcs no-fly "
                          "publishes)")
+    if getattr(args, "no_fly_at", ()) and getattr(args, "no_fly_via", "file") != "gcs":
+        raise ValueError("--no-fly-at needs --no-fly FILE --no-fly-via gcs (the zones change at "
+                         "the GCS)")
     if getattr(args, "no_fly", None):
         from companion.no_fly import load_no_fly
         from gcs_bridge.urban import load_default_map
+        from sim.mission_zones import check_schedule
 
-        load_no_fly(args.no_fly, load_default_map().origin)  # NoFlyError is a ValueError
+        origin = load_default_map().origin
+        load_no_fly(args.no_fly, origin)  # NoFlyError is a ValueError
+        end = args.duration if getattr(args, "duration", None) else float("inf")
+        check_schedule(tuple(getattr(args, "no_fly_at", ())), origin, end)
 
 
 def run(args: argparse.Namespace) -> int:
