@@ -64,8 +64,10 @@ def test_the_uavs_fly_around_a_zone_across_their_orbit(flown: MissionRun) -> Non
         ticks = [json.loads(x) for x in run.logs[name].read_text().splitlines()]
         during = [r for r in ticks if r["t"] >= run.t0_sim_s and "orbit0" in r]
         assert len(during) > 60
-        if run.config.extra_companion_args:  # LVFG flew (nearly) the whole mission
-            lvfg = sum(r.get("guidance") == "fallback_lvfg" for r in during)
+        if run.config.extra_companion_args:  # LVFG flew (nearly) the whole mission: as the
+            # NMPC's fallback, or as the approach law far from the orbit (the same LVFG, the
+            # same zones; a UAV 160 m off after a wide turn was in approach for 33 ticks)
+            lvfg = sum(r.get("guidance") in ("fallback_lvfg", "approach") for r in during)
             assert lvfg >= 0.8 * len(during), (lvfg, len(during))
         # the orbit circle crosses the zone on some ticks: a UAV flying it would enter
         for r in during:
