@@ -236,3 +236,47 @@ def zone_set(seq: int, stamp_s: float, *names: str) -> bytes:
 
     return m.encode_no_fly(m.NoFlyMsg(seq, stamp_s, NoFlyZones(
         "t", names, tuple(NoFlyZone(50.0 * i, 0.0, 10.0) for i in range(len(names))))))
+
+
+# --- the ground's queryables and the relay point through a router (security tests) -----
+def ground_services(options_for: Callable[[str], Any], tmp: Path, params: Any) -> tuple[Any, list[str]]:
+    """The GCS serves an orbit table (``relay-gcs table-serve``'s TableServer) and publishes a
+    relay point; a rogue declares a queryable on the same table key (answering junk) and
+    publishes its own relay point. uav1's board fetches the table (the real table_fetch) and
+    listens to the relay point. Returns (the fetch result or the exception, the relay point
+    routes seen). ``options_for(user)``: that user's client options for the router."""
+    from companion.table_fetch import TableFetchError, fetch_table, key_table
+    from companion.zenoh_session import open_session
+    from gcs_bridge.relay_point import RelayPoint, encode_relay_point, key_relay_point
+    from gcs_bridge.table_server import serve_table
+
+    src = make_table(tmp / "gcs.table", params)
+    sessions = {u: open_session(options_for(u)) for u in ("gcs", "rogue", "uav1")}
+    seen: list[str] = []
+    try:
+        sessions["uav1"].declare_subscriber(key_relay_point("demo"),
+                                            lambda s: seen.append(_route_of(s.payload.to_bytes())))
+        rogue_q = sessions["rogue"].declare_queryable(
+            key_table("demo") + "/**", lambda q: q.reply(q.key_expr, b"junk"))
+        with serve_table(sessions["gcs"], "demo", src, chunk_bytes=16 * 1024):
+            time.sleep(0.4)
+            try:
+                res: Any = fetch_table(sessions["uav1"], "demo", tmp / "board.table", timeout_s=3.0)
+            except TableFetchError as exc:
+                res = exc
+            for who in ("rogue", "gcs"):
+                rp = RelayPoint(100.0, 50.0, 60.0, 45.0, 0.8, (0.0, 0.0, 10.0), who)
+                sessions[who].put(key_relay_point("demo"), encode_relay_point(rp))
+            wait_for(lambda: "gcs" in seen)
+            time.sleep(0.3)
+        rogue_q.undeclare()
+        return res, seen
+    finally:
+        for s in sessions.values():
+            s.close()
+
+
+def _route_of(payload: bytes) -> str:
+    import json
+
+    return str(json.loads(payload)["route"])

@@ -17,7 +17,7 @@ import zenoh
 from companion import messages as m
 from companion.zenoh_link import ZenohLink
 from companion.zenoh_session import ZenohOptions, open_session
-from tests.deploy_support import free_port, wait_for, zone_set
+from tests.deploy_support import free_port, ground_services, wait_for, zone_set
 
 DEPLOY = Path(__file__).resolve().parent.parent / "companion" / "deploy"
 USERS = {"gcs": "pw-gcs-123", "uav1": "pw-uav1-123", "uav2": "pw-uav2-123",
@@ -121,6 +121,24 @@ def test_control_without_the_secure_config_the_rogue_gets_through(plain_router):
     assert "rogue" in got and "gcs" in got
     assert spoofed is not None and spoofed.msg.seq == 50
     assert zones is not None and zones.msg.seq == 9  # the rogue's newer set won
+
+
+def test_the_gcs_s_table_and_relay_point_pass_the_secure_router_and_a_rogue_s_do_not(
+        router, tmp_path, params):
+    port, secure = router
+    res, seen = ground_services(lambda u: _client(port, u, secure=secure), tmp_path, params)
+    assert not isinstance(res, Exception), res  # the board fetched and verified the table
+    assert res.replaced and (tmp_path / "board.table").read_bytes() == (tmp_path / "gcs.table").read_bytes()
+    assert seen and set(seen) == {"gcs"}  # the rogue's relay point was dropped at the router
+
+
+def test_control_the_plain_router_lets_the_rogue_s_queryable_and_relay_point_through(
+        plain_router, tmp_path, params):
+    port, secure = plain_router
+    res, seen = ground_services(lambda u: _client(port, u, secure=secure), tmp_path, params)
+    assert "rogue" in seen and "gcs" in seen
+    # the rogue's junk reply reaches the board too (its fetch is refused or races the GCS's)
+    print(f"PLAIN ROUTER: fetch -> {res!r}")
 
 
 def test_wrong_password_or_no_credentials_cannot_connect(router):

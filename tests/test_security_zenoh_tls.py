@@ -40,7 +40,7 @@ from companion.zenoh_session import (
 from gcs_bridge.convoy import TrackConfig, publish_loop
 from gcs_bridge.routes import Route
 from gcs_bridge.sources.route_player import RoutePlayer
-from tests.deploy_support import free_port, wait_for, zone_set
+from tests.deploy_support import free_port, ground_services, wait_for, zone_set
 from tests.tls_certs import Pki, have_openssl, issue, make_ca
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -261,6 +261,23 @@ def test_control_without_access_control_the_rogue_gets_through(pki, port):
     assert "rogue" in got and "gcs" in got and eavesdropped >= 1
     assert zones is not None and zones.msg.seq == 9  # the rogue's newer set won
     assert spoofed is not None and spoofed.msg.seq == 1
+
+
+def test_the_gcs_s_table_and_relay_point_pass_the_tls_router_and_the_rogue_s_do_not(pki, port,
+                                                                                     tmp_path, params):
+    """Table fetch (a Zenoh query) and the relay point through the TLS router with its access
+    control: only CN gcs may serve tables and publish the relay point (CN rogue, of our CA,
+    neither); without the access control the rogue's relay point arrives (the control)."""
+    ours, _ = pki
+    with open_session(_router(port, ours)):
+        res, seen = ground_services(lambda u: _client(port, ours, u), tmp_path, params)
+    assert not isinstance(res, Exception), res
+    assert res.replaced and set(seen) == {"gcs"}
+    port2 = free_port()
+    with open_session(_router(port2, ours, acl=False)):
+        (tmp_path / "plain").mkdir()
+        _, seen = ground_services(lambda u: _client(port2, ours, u), tmp_path / "plain", params)
+    assert "rogue" in seen and "gcs" in seen
 
 
 # --- the edge check before zenoh.open ----------------------------------------------------------
