@@ -106,3 +106,70 @@ def test_the_command_feeds_a_companion_and_follows_edits(tmp_path) -> None:
     assert "zone set 2 (2 zones)" in out
     assert "radius_m is missing" in err or "the centre needs" in err, err
     assert "set 2 stays in force" in err
+
+
+def test_stamps_never_go_back_and_a_restart_continues_past_the_last_set(tmp_path) -> None:
+    from companion.messages import NoFlyMsg
+    from companion.no_fly import NoFlyZones
+    from companion.no_fly_live import LiveZones, Offer
+    from gcs_bridge.no_fly_pub import default_state_path
+
+    p = tmp_path / "z.toml"
+    write(p, ONE)
+    state = default_state_path(p)
+    assert state == tmp_path / ".z.toml.last-set.json"
+    board = LiveZones(NoFlyZones("", (), ()), slots=8)  # what a companion holds
+    zf = ZoneFile(p, ORIGIN, wall=lambda: 100.0, state=state)
+    assert (zf.msg.seq, zf.msg.stamp_s) == (1, 100.0) and zf.note == ""
+    assert board.offer(zf.msg) is Offer.APPLIED
+    write(p, TWO)
+    msg2 = zf.poll().msg  # the clock did not move: the stamp still does
+    assert msg2.seq == 2 and msg2.stamp_s > 100.0 and board.offer(msg2) is Offer.APPLIED
+    # restarted on a GCS whose clock is now 10 min behind: it continues past set 2
+    again = ZoneFile(p, ORIGIN, wall=lambda: 100.0 - 600.0, state=state)
+    assert again.msg.seq == 3 and again.msg.stamp_s > msg2.stamp_s
+    assert board.offer(again.msg) is Offer.APPLIED and board.gcs_seq == 3
+    # without the state file, the old behaviour: set 1 on the wall clock, which loses
+    lost = ZoneFile(p, ORIGIN, wall=lambda: 100.0 - 600.0)
+    assert lost.msg.seq == 1 and board.offer(lost.msg) is Offer.SAME
+    assert isinstance(lost.msg, NoFlyMsg)
+
+
+@pytest.mark.parametrize("content, match", [
+    ("{not json", "unusable"),
+    ('{"stamp_s": "x", "seq": 2}', "unusable"),
+    ('{"stamp_s": 10.0, "seq": -1}', "unusable"),
+    ('{"stamp_s": NaN, "seq": 1}', "unusable"),
+    ('{"seq": 1}', "unusable"),
+])
+def test_a_bad_state_file_is_said_and_the_wall_clock_orders(tmp_path, content, match) -> None:
+    p = tmp_path / "z.toml"
+    write(p, ONE)
+    st = tmp_path / "state.json"
+    st.write_text(content)
+    zf = ZoneFile(p, ORIGIN, wall=lambda: 100.0, state=st)
+    assert match in zf.note and (zf.msg.seq, zf.msg.stamp_s) == (1, 100.0)
+
+
+def test_an_unwritable_state_file_is_said(tmp_path) -> None:
+    p = tmp_path / "z.toml"
+    write(p, ONE)
+    zf = ZoneFile(p, ORIGIN, wall=lambda: 100.0, state=tmp_path / "no-such-dir" / "s.json")
+    assert "cannot be written" in zf.note and zf.msg.seq == 1
+
+
+def test_the_command_restarted_continues_the_numbering(tmp_path) -> None:
+    p = tmp_path / "z.toml"
+    write(p, ONE)
+    cmd = [*RELAY_GCS, "no-fly", str(p), "--mission", "nfs", "--period", "0.1", "--count", "2",
+           "--listen", "tcp/127.0.0.1:0"]
+    first = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=60)
+    assert first.returncode == 0, first.stderr
+    assert "zone set 1 (1 zones)" in first.stdout
+    second = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=60)
+    assert second.returncode == 0, second.stderr
+    assert "zone set 2 (1 zones)" in second.stdout  # not set 1 again
+    assert (tmp_path / ".z.toml.last-set.json").is_file()
+    third = subprocess.run([*cmd, "--no-state"], env=_env(), capture_output=True, text=True,
+                           timeout=60)
+    assert "zone set 1 (1 zones)" in third.stdout

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from pathlib import Path
 
 from companion import messages as m
 from companion.no_fly import NoFlyError
@@ -23,7 +24,7 @@ from companion.zenoh_session import (
     options_from_args,
 )
 from gcs_bridge.commands.convoy_cmd import parse_origin
-from gcs_bridge.no_fly_pub import ZoneFile
+from gcs_bridge.no_fly_pub import ZoneFile, default_state_path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,6 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="publish the set in force (and look at the file) every this many seconds (default 1)")
     p.add_argument("--count", type=int, default=None, help="stop after this many publications")
     p.add_argument("--quiet", action="store_true", help="only changes and errors")
+    p.add_argument("--state", default=None, metavar="FILE",
+                   help="where the last set's number and stamp are kept, so a restart continues "
+                        "past them (default: .FILE.last-set.json beside the zone file)")
+    p.add_argument("--no-state", action="store_true",
+                   help="keep no state: a restart numbers from set 1 on the wall clock")
     add_zenoh_arguments(p)
 
 
@@ -55,12 +61,15 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--period {args.period:g} must be in [0.05, 60] s")
         if args.count is not None and args.count < 1:
             raise ValueError("--count must be at least 1")
-        zf = ZoneFile(args.file, parse_origin(args.origin))
+        state = None if args.no_state else Path(args.state or default_state_path(args.file))
+        zf = ZoneFile(args.file, parse_origin(args.origin), state=state)
         opts = options_from_args(args)
     except (ParamsError, NoFlyError, ValueError, ZenohConfigError) as exc:
         return _err(str(exc))
     stop = threading.Event()  # (Ctrl-C ends the loop)
     sent = 0
+    if zf.note:
+        print(f"relay-gcs no-fly: {zf.note}", file=sys.stderr, flush=True)
     print(f"zone set {zf.msg.seq} ({len(zf.msg.zones.zones)} zones): {zf.msg.zones.describe()}",
           flush=True)
     try:
