@@ -183,18 +183,22 @@ class RelayPublisher:
 
     def _finish(self, job: cf.Future[Found]) -> None:
         self._job = None
+        now = self.watch.check(self.point.x_m, self.point.y_m, self.point.radius_m)
         try:
             found = job.result()
-        except RelayPointError as exc:
-            _say(f"no loiter circle clears the zones of GCS set {self._job_seq}: {exc}. The relay "
-                 f"point stays at ({self.point.x_m:.0f}, {self.point.y_m:.0f}) m and conflicts "
-                 f"with {self.point.zone_conflict}: move the relay UAV by hand or lift the zone")
-            return
-        now = self.watch.check(self.point.x_m, self.point.y_m, self.point.radius_m)
+        except Exception as exc:  # RelayPointError: no circle; anything else: a bug, said
+            if now.clear:
+                return self._stays(now.seq)
+            if now.seq != self._job_seq:  # a newer set came during the search: its zones
+                return self._start_search(now.seq)
+            why = str(exc) if isinstance(exc, RelayPointError) else f"search failed: {exc!r}"
+            _say(f"no loiter circle clears the zones of GCS set {self._job_seq}: {why}. The "
+                 f"relay point stays at ({self.point.x_m:.0f}, {self.point.y_m:.0f}) m and "
+                 f"conflicts with {self.point.zone_conflict}: move the relay UAV by hand or "
+                 f"lift the zone")
+            return None
         if now.clear:  # a newer set lifted the zone during the search: stay
-            _say(f"GCS set {now.seq} cleared the loiter circle during the search; the relay "
-                 f"point stays")
-            return
+            return self._stays(now.seq)
         p = found.point
         chk = self.watch.check(p.x_m, p.y_m, p.radius_m)
         if not chk.clear:  # a newer set put a zone on the new circle too: again
@@ -209,7 +213,13 @@ class RelayPublisher:
             _say(f"  WGS84 {p.lat_deg:.7f}, {p.lon_deg:.7f}, {p.alt_amsl_m:.1f} m AMSL: move the "
                  f"relay UAV's loiter there (radius {p.radius_m:.0f} m)")
         if self.out:
-            write_out(self.out, self.found)
+            try:
+                write_out(self.out, self.found)
+            except OSError as exc:
+                _say(f"could not rewrite {self.out} ({exc}); the new point is published")
+
+    def _stays(self, seq: int) -> None:
+        _say(f"GCS set {seq} cleared the loiter circle during the search; the relay point stays")
 
     # --- the loop ---------------------------------------------------------------------
     def run(self, session: Any, *, period_s: float, count: int | None = None,

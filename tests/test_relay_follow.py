@@ -163,6 +163,29 @@ def test_no_clear_circle_keeps_the_point_flagged(capsys) -> None:
     assert "no loiter circle clears the zones of GCS set 1" in capsys.readouterr().out
 
 
+def test_a_failing_search_keeps_the_point_flagged_and_a_newer_set_is_searched_for(capsys) -> None:
+    gate = threading.Event()
+    moved = RelayPoint(600.0, 300.0, 43.0, 45.0, 0.7, (20.0, 30.0, 10.0))
+    search = FakeSearch([RuntimeError("numba fell over"), moved], gate)
+    pub = RelayPublisher("k", "t", Found(RP, None), search, NONE, None, follow_gcs=True)  # type: ignore[arg-type]
+    pub.on_zone_set(m.encode_no_fly(zset(1, 100.0, ("crane", 275.0, 155.0, 20.0))))
+    pub.step()
+    pub.on_zone_set(m.encode_no_fly(zset(2, 101.0, ("crane", 275.0, 155.0, 20.0),
+                                         ("mast", 230.0, 100.0, 10.0))))
+    pub.step()  # set 2 arrives while set 1's search runs
+    gate.set()
+    _settle(pub)  # set 1's search failed: set 2's zones are searched for at once
+    assert len(search.asked) == 2 and len(search.asked[1]) == 2
+    assert (pub.point.x_m, pub.point.zones_seq, pub.point.zone_conflict) == (600.0, 2, "")
+    search = FakeSearch([RuntimeError("numba fell over")])
+    pub = RelayPublisher("k", "t", Found(RP, None), search, NONE, None, follow_gcs=True)  # type: ignore[arg-type]
+    pub.on_zone_set(m.encode_no_fly(zset(1, 100.0, ("crane", 275.0, 155.0, 20.0))))
+    pub.step()
+    _settle(pub)  # no crash: the point stays, flagged, and the command says why
+    assert pub.point.x_m == 250.0 and pub.point.zone_conflict == "gcs:crane"
+    assert "search failed: RuntimeError('numba fell over')" in capsys.readouterr().out
+
+
 def test_a_zone_lifted_during_the_search_keeps_the_point(capsys) -> None:
     gate = threading.Event()
     search = FakeSearch([RelayPoint(250.0, 50.0, 43.0, 45.0, 0.82, (20.0, 30.0, 10.0))], gate)
