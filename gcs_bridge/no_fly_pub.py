@@ -28,6 +28,7 @@ from pathlib import Path
 from companion.frames import GeoOrigin
 from companion.messages import NoFlyMsg
 from companion.no_fly import NoFlyError, NoFlyZones, load_no_fly
+from gcs_bridge.atomic import write_atomic
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,10 +84,9 @@ class ZoneFile:
     def _save_state(self) -> None:
         if self._state is None:
             return
-        tmp = self._state.with_name(f"{self._state.name}.tmp")
         try:
-            tmp.write_text(json.dumps({"stamp_s": self.msg.stamp_s, "seq": self.msg.seq}) + "\n")
-            os.replace(tmp, self._state)
+            write_atomic(self._state, json.dumps({"stamp_s": self.msg.stamp_s,
+                                                  "seq": self.msg.seq}) + "\n")
         except OSError as exc:
             if not self.note:
                 self.note = (f"{self._state}: cannot be written ({exc.strerror or exc}); a "

@@ -18,7 +18,6 @@ import concurrent.futures as cf
 import dataclasses
 import json
 import math
-import os
 import queue
 import sys
 import threading
@@ -32,6 +31,7 @@ from companion import messages as m
 from companion.guidance import NoFlyZone
 from companion.no_fly import NoFlyZones
 from companion.params import Params
+from gcs_bridge.atomic import write_atomic
 from gcs_bridge.relay_follow import RelayZoneWatch, SetCheck
 from gcs_bridge.relay_point import (
     ChainStats,
@@ -87,10 +87,7 @@ def write_out(path: str | Path, found: Found) -> None:
     doc: dict[str, object] = {"relay_point": found.point.as_dict()}
     if found.chain is not None:
         doc["chain"] = found.chain.as_dict()
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, p)
+    write_atomic(path, json.dumps(doc, indent=2) + "\n")
 
 
 def _say(msg: str) -> None:

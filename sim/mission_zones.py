@@ -19,6 +19,7 @@ from typing import Any
 
 from companion.frames import GeoOrigin
 from companion.no_fly import NoFlyError, load_no_fly
+from gcs_bridge.atomic import write_atomic
 
 INITIAL = "no_fly.toml"
 PUBLISHED = "gcs-no-fly.toml"  # the working copy relay-gcs no-fly publishes
@@ -90,9 +91,7 @@ class ZoneSchedule:
 
 def _replace(path: Path, data: bytes) -> None:
     """Replace the file whole, with a new modification time (relay-gcs no-fly polls it)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_atomic(path, data)
     st = os.stat(path)
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
 

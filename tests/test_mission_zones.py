@@ -116,3 +116,16 @@ def test_help_names_the_option() -> None:
     out = subprocess.run([sys.executable, "-m", "sim.cli", "mission", "--help"], capture_output=True,
                          text=True, cwd=ROOT, check=True).stdout
     assert "--no-fly-at T:FILE" in out
+
+
+def test_write_atomic_replaces_whole_and_keeps_the_old_file_on_failure(tmp_path: Path) -> None:
+    from gcs_bridge.atomic import write_atomic
+
+    p = tmp_path / "f.json"
+    write_atomic(p, "one")
+    write_atomic(p, b"two")
+    assert p.read_text() == "two" and sorted(x.name for x in tmp_path.iterdir()) == ["f.json"]
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OSError):
+        write_atomic(tmp_path / "d", "x")  # a folder cannot be replaced by a file
+    assert p.read_text() == "two" and sorted(x.name for x in tmp_path.iterdir()) == ["d", "f.json"]
