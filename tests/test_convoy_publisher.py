@@ -96,11 +96,14 @@ def test_publish_loop_on_manual_clock_over_zenoh(tmp_path):
         sub_s.declare_subscriber(m.key_track("t1"), lambda s: got.append(m.decode_track(s.payload.to_bytes())))
         sub_s.liveliness().declare_subscriber(
             m.key_alive_gcs("t1"), lambda s: alive.append(str(s.kind)), history=True)
-        # wait for the link (real I/O, bounded)
-        for _ in range(100):
-            if list(pub_s.info.peers_zid()):
+        # wait until the subscriber's declaration has reached the publishing session (real
+        # I/O, bounded): a link alone is not enough, the first puts were lost on a loaded box
+        probe = pub_s.declare_publisher(m.key_track("t1"))
+        for _ in range(250):
+            if probe.matching_status.matching:
                 break
             time.sleep(0.02)
+        probe.undeclare()
         clock = ManualClock(1000.0)
         player = RoutePlayer(route, start_s=1000.0)
         builder = publish_loop(pub_s, player, clock, mission="t1",
