@@ -203,9 +203,14 @@ def test_pair_companion_restart(flown: tuple[MissionRun, dict[str, Any]]) -> Non
     ev = doc["faults"]["events"][1]
     cp = run.params.companion
     u1, u2 = ev["uavs"]["uav1"], ev["uavs"]["uav2"]
-    # uav1 notices the pair gone and flies alone, commanding every tick ...
+    # uav1 notices the pair gone and flies alone, commanding every tick, until the restarted
+    # pair's first tick (its first plan may reach uav1 before the harness hears its status,
+    # which is what up_sim_s marks: CI saw uav1 engaged again one tick before up_sim_s)
     rows1 = _ticks(run, "uav1")
-    down1 = [r for r in rows1 if ev["kill_sim_s"] + 2 * cp.tick_s <= r["t"] <= ev["up_sim_s"]]
+    first2 = min((r["t"] for r in _ticks(run, "uav2") if r["t"] >= ev["restart_sim_s"]),
+                 default=ev["up_sim_s"])
+    end1 = min(ev["up_sim_s"], first2)
+    down1 = [r for r in rows1 if ev["kill_sim_s"] + 2 * cp.tick_s <= r["t"] < end1]
     assert down1 and all(r["state"] == "degraded" and "pair_missing" in r["reasons"]
                          for r in down1), [(r["state"], r["reasons"]) for r in down1]
     assert u1["longest_command_gap_s"] <= 2 * cp.tick_s + 0.05 and u1["outside_envelope"] == 0
