@@ -20,7 +20,7 @@ restart of the command away. No I/O here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from companion.messages import NoFlyMsg
 from companion.no_fly import MAX_ZONES, NoFlyZones
@@ -62,7 +62,7 @@ class SetCheck:
 class RelayZoneWatch:
     board: NoFlyZones  # the command's own --no-fly file (may be empty)
     margin_m: float
-    _live: LiveZones | None = None
+    _live: LiveZones = field(init=False)
 
     def __post_init__(self) -> None:
         # every set decode_no_fly passes has at most MAX_ZONES zones: the relay refuses none
@@ -70,12 +70,10 @@ class RelayZoneWatch:
 
     @property
     def zones(self) -> NoFlyZones:
-        assert self._live is not None
         return self._live.zones
 
     @property
     def gcs_seq(self) -> int:
-        assert self._live is not None
         return self._live.gcs_seq
 
     def check(self, x_m: float, y_m: float, radius_m: float) -> SetCheck:
@@ -85,7 +83,6 @@ class RelayZoneWatch:
 
     def offer(self, msg: NoFlyMsg, x_m: float, y_m: float, radius_m: float) -> SetCheck | None:
         """None for a set that is not newer than the one in force (a repeat, a late one)."""
-        assert self._live is not None
         if self._live.offer(msg) is not Offer.APPLIED:
             return None
         return self.check(x_m, y_m, radius_m)
